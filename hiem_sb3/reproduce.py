@@ -20,7 +20,9 @@ remaining methods (a method interrupted mid-training starts again from scratch).
 method's folder to redo it, or pass ``--overwrite`` to redo all. The fixed episodes are read
 back from ``episodes.json`` so that every method is judged on the same ones, and a folder
 written with other settings (``settings.json``) is refused rather than mixed. The table and
-``results.json`` cover the methods of the current command (``--methods``).
+``results.json`` cover every method with a saved result in ``--out``, so runs of different
+``--methods`` add up to one table. ``--jobs 2`` trains two methods at once, one process each
+(on 2 cores this about halves the wall time).
 
 All settings are in :data:`FULL` (and :data:`QUICK`, for smoke tests) at the top of this file.
 """
@@ -49,7 +51,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
-from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
+from hiem_sb3.common.evaluation import (
+    Episode,
+    evaluate,
+    exploration,
+    load_episodes,
+    make_episodes,
+    save_episodes,
+)
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.metrics import METRIC_KEYS
 
@@ -81,6 +90,9 @@ class Settings:
     :param n_eval_episodes: number of fixed evaluation episodes (the paper: 100)
     :param n_curve_episodes: episodes of each learning-curve evaluation (the first ones of the fixed list)
     :param eval_freq: environment steps between learning-curve evaluations
+    :param eval_epsilon: every evaluation acts with ``deterministic=False`` and this epsilon for
+        the epsilon-greedy methods (DQN, OC, HIEM family: the DQN paper's 0.05); greedy acting
+        in a deterministic env loops forever on aliased views. A2C samples its policy
     :param max_episode_steps: episode limit in atomic actions (the paper: 500)
     :param hidden: units of every fully connected layer, for all learned methods
     :param learning_rate: learning rate of all learned methods (RMSProp)
@@ -104,6 +116,7 @@ class Settings:
     n_eval_episodes: int = 100
     n_curve_episodes: int = 20
     eval_freq: int = 15_000
+    eval_epsilon: float = 0.05
     max_episode_steps: int = 500
     hidden: int = 128
     learning_rate: float = 1e-3
@@ -250,7 +263,8 @@ class ProgressCallback(BaseCallback):
 
 
 def rollout(model: Any, env: gym.Env, episode: Episode) -> dict[str, Any]:
-    """Play one episode and record the poses and (for HIEM-family models) the running sub-goal label.
+    """Play one episode (as evaluations do: ``deterministic=False``) and record the poses and (for
+    HIEM-family models) the running sub-goal label.
 
     :param model: a policy with SB3-style ``predict``
     :param env: its evaluation env
@@ -264,7 +278,7 @@ def rollout(model: Any, env: gym.Env, episode: Episode) -> dict[str, Any]:
     first, done = True, False
     while not done:
         batch = {k: np.asarray(v)[None] for k, v in obs.items()}
-        action, state = model.predict(batch, state=state, episode_start=np.array([first]), deterministic=True)
+        action, state = model.predict(batch, state=state, episode_start=np.array([first]), deterministic=False)
         if subgoals is not None:
             subgoals.append(int(model.subgoal_labels(state)[0]))
         obs, _, terminated, truncated, info = env.step(int(np.asarray(action).reshape(-1)[0]))
@@ -335,6 +349,8 @@ def run_method(
             eval_freq=settings.eval_freq,
             episodes=episodes[: settings.n_curve_episodes],
             log_path=folder,
+            deterministic=False,
+            exploration_rate=settings.eval_epsilon,
             verbose=0,
         )
         progress = ProgressCallback(spec.label, spec.timesteps, settings.progress_freq, eval_cb)
@@ -347,11 +363,13 @@ def run_method(
             for e in eval_cb.evaluations
         ]
     start = time.perf_counter()
-    metrics = evaluate(model, eval_env, episodes=episodes)
+    np.random.seed(settings.seed)  # SB3's and HIEM's epsilon-greedy draw from numpy's global generator
+    metrics = evaluate(model, eval_env, episodes=episodes, deterministic=False, exploration_rate=settings.eval_epsilon)
     eval_wall = time.perf_counter() - start
     trajectory = None
     if key in FIGURE_METHODS or spec.kind == "oracle":
-        trajectory = dict(rollout(model, eval_env, episodes[figure_index]), episode=figure_index)
+        with exploration(model, settings.eval_epsilon):
+            trajectory = dict(rollout(model, eval_env, episodes[figure_index]), episode=figure_index)
     result = _clean(
         {
             "key": key,
@@ -376,6 +394,46 @@ def run_method(
     for env in {id(eval_env): eval_env, id(train_env): train_env}.values():
         env.close()
     return result
+
+
+def _run_method_job(args: tuple[Any, ...]) -> dict[str, Any]:
+    key, settings, out, episodes, figure_index, overwrite = args
+    import hiem_envs  # noqa: F401  (registers ObjectSearch-v0 in the worker)
+
+    if settings.num_threads > 0:
+        th.set_num_threads(settings.num_threads)
+    return run_method(key, settings, out, episodes, figure_index, overwrite)
+
+
+def run_methods(
+    keys: Sequence[str],
+    settings: Settings,
+    out: Path,
+    episodes: list[Episode],
+    figure_index: int,
+    overwrite: bool,
+    jobs: int = 1,
+) -> list[dict[str, Any]]:
+    """:func:`run_method` for each row, ``jobs`` at a time in worker processes (1: in this one).
+
+    :param keys: the rows
+    :param settings: the run's settings
+    :param out: the output folder
+    :param episodes: the fixed evaluation episodes
+    :param figure_index: index in ``episodes`` of the Fig. 3 start
+    :param overwrite: redo rows whose results exist
+    :param jobs: rows trained at once (each process uses ``settings.num_threads`` torch threads)
+    """
+    if jobs < 1:
+        raise SystemExit(f"--jobs must be at least 1, got {jobs}")
+    tasks = [(k, settings, out, episodes, figure_index, overwrite) for k in keys]
+    if jobs == 1 or len(keys) < 2:
+        return [_run_method_job(t) for t in tasks]
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        return list(pool.map(_run_method_job, tasks))
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -510,6 +568,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=None, help="seed of every algorithm (default 0)")
     parser.add_argument("--episodes", type=int, default=None, help="number of fixed evaluation episodes")
     parser.add_argument("--overwrite", action="store_true", help="redo methods whose results exist")
+    parser.add_argument("--jobs", type=int, default=1, help="methods trained at once, one process each (default 1)")
     return parser.parse_args(argv)
 
 
@@ -556,7 +615,15 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     print(f"hiem-reproduce: {settings.scene}, {len(episodes)} fixed episodes, methods {', '.join(keys)}", flush=True)
     start = time.perf_counter()
     figure_index = figure_episode(settings, episodes)
-    results = [run_method(k, settings, out, episodes, figure_index, args.overwrite) for k in keys]
+    results = run_methods(keys, settings, out, episodes, figure_index, args.overwrite, args.jobs)
+    # the table covers every row with a saved result, so runs of different --methods add up
+    ran = {r["key"] for r in results}
+    for key in settings.methods:
+        path = out / "methods" / key / "result.json"
+        if key not in ran and path.exists():
+            results.append(dict(json.loads(path.read_text()), skipped=True))
+    order = list(settings.methods)
+    results.sort(key=lambda r: order.index(r["key"]))
     table = make_table(results)
     print("\n" + table, flush=True)
     (out / "table.md").write_text(table)

@@ -160,6 +160,30 @@ def test_state_and_episode_start_are_threaded(tiny: gym.Env) -> None:
     assert policy.calls == expected
 
 
+class EpsilonPolicy(RandomPolicy):
+    """A random policy that records the exploration rate it acts with."""
+
+    def __init__(self, env: gym.Env, seed: int) -> None:
+        super().__init__(env, seed=seed)
+        self.exploration_rate = 0.7
+        self.seen: set[float] = set()
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False):
+        self.seen.add(self.exploration_rate)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+def test_evaluation_exploration_rate_is_set_then_restored(tiny: gym.Env) -> None:
+    policy = EpsilonPolicy(tiny, seed=0)
+    evaluate(policy, tiny, n_episodes=3, deterministic=False, exploration_rate=0.05)
+    assert policy.seen == {0.05}
+    assert policy.exploration_rate == 0.7
+    with pytest.raises(ValueError, match="exploration_rate"):
+        evaluate(policy, tiny, n_episodes=1, exploration_rate=1.5)
+    assert policy.exploration_rate == 0.7
+    evaluate(RandomPolicy(tiny, seed=0), tiny, n_episodes=1, exploration_rate=0.05)  # no such attribute: left alone
+
+
 # -- bad input -------------------------------------------------------------------------------------------
 def test_bad_input(tiny: gym.Env) -> None:
     policy = RandomPolicy(tiny, seed=0)

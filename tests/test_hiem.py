@@ -136,6 +136,15 @@ def test_termination_gradient_sign() -> None:
     assert logits.grad[1, 0] < 0
     # only the running sub-goal's termination gets gradient
     assert th.all(logits.grad[:, 1:] == 0)
+    # V of the epsilon-greedy high level: a sub-goal above the mean but below the max is kept
+    # for epsilon = 1 (V = mean) and dropped for epsilon = 0 (V = max)
+    q_mid = th.tensor([[3.0, 4.0, 0.0]])
+    for epsilon, sign in ((0.0, -1), (1.0, 1)):
+        logits3 = th.zeros(1, 3, requires_grad=True)
+        termination_loss(
+            th.sigmoid(logits3), q_mid, th.tensor([0]), th.ones(1, 3, dtype=th.bool), th.ones(1), 0.0, epsilon
+        ).backward()
+        assert logits3.grad is not None and sign * logits3.grad[0, 0] > 0
     # the margin makes termination slightly costly when all values are equal
     logits2 = th.zeros(1, 2, requires_grad=True)
     termination_loss(
@@ -240,6 +249,22 @@ def test_bad_arguments() -> None:
 
 def test_threshold_defaults_to_env() -> None:
     assert small_model(FakeObjectSearchEnv(success_threshold=0.123)).intrinsic_threshold == pytest.approx(0.123)
+
+
+def test_threshold_per_label_from_the_env_best_shares() -> None:
+    env = FakeObjectSearchEnv()
+    best = np.zeros(N_LABELS, dtype=np.float32)
+    best[1], best[2] = 0.5, 0.02
+    env.label_best_shares = best  # type: ignore[attr-defined]
+    model = small_model(env, approach_share=0.2, approach_fraction=0.6)
+    thresholds = np.asarray(model.intrinsic_threshold)
+    assert thresholds.shape == (N_LABELS,)
+    # capped at approach_share, else 0.6 of the best share; labels never seen get the cap
+    np.testing.assert_allclose(thresholds[[0, 1, 2]], [0.2, 0.2, 0.012], rtol=1e-6)
+    with pytest.raises(ValueError, match="one per label"):
+        small_model(FakeObjectSearchEnv(), intrinsic_threshold=np.full(3, 0.1))
+    with pytest.raises(ValueError, match=r"\(0, 1\]"):
+        small_model(FakeObjectSearchEnv(), intrinsic_threshold=0.0)
 
 
 # --------------------------------------------------------------------------- acting

@@ -77,7 +77,17 @@ def test_resume_skips_finished_methods(quick_run: tuple[Path, dict], capsys: pyt
     printed = capsys.readouterr().out
     assert "DQN: result exists" in printed and "Random: evaluating" in printed
     assert done.stat().st_mtime_ns == before
-    assert set(summary["results"]) == {"dqn", "random"} and (redo / "result.json").exists()
+    assert (redo / "result.json").exists()
+    assert set(summary["results"]) == set(QUICK.methods)  # the table still covers every saved row
+
+
+def test_parallel_jobs_and_runs_of_different_methods_add_up(tmp_path: Path) -> None:
+    reproduce.run(["--quick", "--out", str(tmp_path), "--jobs", "2", "--methods", "oracle,random"])
+    summary = reproduce.run(["--quick", "--out", str(tmp_path), "--methods", "dqn"])
+    assert list(summary["results"]) == ["oracle", "random", "dqn"]  # the paper's order
+    table = (tmp_path / "table.md").read_text()
+    assert all(f"| {name} |" in table for name in ("Oracle", "Random", "DQN"))
+    assert summary["results"]["oracle"]["metrics"]["spl"] == 1.0
 
 
 def test_unknown_method_is_refused(tmp_path: Path) -> None:

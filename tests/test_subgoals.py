@@ -13,6 +13,7 @@ from hiem_sb3.common.subgoals import (
     label_shares,
     quantize_shares,
     subgoal_lookup,
+    subgoal_thresholds,
     valid_subgoal_mask,
 )
 
@@ -64,6 +65,17 @@ def test_intrinsic_reward_threshold() -> None:
     np.testing.assert_array_equal(intrinsic_reward(shares, subgoals, SUBGOALS, 0.25), [1, 0, 0, 0])
     np.testing.assert_array_equal(intrinsic_reward(shares, subgoals, SUBGOALS, 0.26), [0, 0, 0, 0])
     np.testing.assert_array_equal(intrinsic_reward(shares, subgoals, SUBGOALS, 0.001), [1, 1, 0, 0])
+
+
+def test_intrinsic_reward_per_label_threshold() -> None:
+    shares = label_shares(synthetic_segmentation()[None].repeat(4, axis=0), N_LABELS)
+    subgoals = np.array([LOOKUP[SOFA], LOOKUP[TV], LOOKUP[CHAIR], len(SUBGOALS)])
+    per_label = np.full(N_LABELS, 0.001, dtype=np.float32)
+    per_label[SOFA] = 0.9  # the sofa now needs far more of the view; the TV still counts
+    np.testing.assert_array_equal(intrinsic_reward(shares, subgoals, SUBGOALS, per_label), [0, 1, 0, 0])
+    thresholds = subgoal_thresholds(per_label, subgoals, SUBGOALS)
+    np.testing.assert_allclose(thresholds[:3], [0.9, 0.001, 0.001])
+    assert thresholds[3] == np.inf  # "random" is never reached
 
 
 def test_downsample_segmentation_area_pooling() -> None:

@@ -202,6 +202,7 @@ class ObjectSearchEnv(gym.Env[ObsType, np.int64]):
                     f"valid targets: {', '.join(sorted(present))}"
                 )
             ids.append(lab)
+        self.label_best_shares = self.table.areas.max(axis=0).astype(np.float32)
         self.label_thresholds = self._thresholds(threshold)
         self.thresholds = {lab: float(self.label_thresholds[lab]) for lab in ids}
         self.success_threshold = (

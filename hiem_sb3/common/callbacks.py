@@ -41,6 +41,8 @@ class ObjectSearchEvalCallback(EventCallback):
     :param verbose: 0 silent, 1 one line per evaluation
     :param episodes: a fixed episode list (e.g. the one every method of a comparison shares)
     :param callback_on_new_best: a callback triggered when a new best SPL is reached
+    :param exploration_rate: epsilon of epsilon-greedy models during evaluations (with
+        ``deterministic=False``; 0.05 is the DQN paper's), None: the model's current one
     """
 
     def __init__(
@@ -55,6 +57,7 @@ class ObjectSearchEvalCallback(EventCallback):
         verbose: int = 1,
         episodes: list[Episode] | None = None,
         callback_on_new_best: BaseCallback | None = None,
+        exploration_rate: float | None = None,
     ) -> None:
         super().__init__(callback_on_new_best, verbose=verbose)
         self.eval_env = eval_env
@@ -64,6 +67,7 @@ class ObjectSearchEvalCallback(EventCallback):
         self.best_model_save_path = None if best_model_save_path is None else Path(best_model_save_path)
         self.log_path = None if log_path is None else Path(log_path)
         self.deterministic = deterministic
+        self.exploration_rate = exploration_rate
         # drawn once (in _init_callback, when None) so every evaluation uses the same episodes
         self.episodes: list[Episode] | None = episodes
         self.best_spl = -math.inf
@@ -98,7 +102,13 @@ class ObjectSearchEvalCallback(EventCallback):
 
     def _evaluate(self) -> dict[str, Any]:
         """Run the model on the fixed episodes; returns :func:`~hiem_sb3.common.evaluation.evaluate`'s dict."""
-        return evaluate(self.model, self.eval_env, episodes=self.episodes, deterministic=self.deterministic)
+        return evaluate(
+            self.model,
+            self.eval_env,
+            episodes=self.episodes,
+            deterministic=self.deterministic,
+            exploration_rate=self.exploration_rate,
+        )
 
     def _log(self, metrics: dict[str, Any]) -> None:
         """Record ``eval/<metric>`` for each metric and write them out at the current step.

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -285,6 +286,7 @@ def evaluate(
     episodes: Sequence[Episode] | None = None,
     deterministic: bool = True,
     gamma: float = DEFAULT_GAMMA,
+    exploration_rate: float | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on fixed episodes of an ObjectSearch-v0 env, with the paper's metrics.
 
@@ -300,6 +302,9 @@ def evaluate(
     :param episodes: a fixed episode list (e.g. from :func:`load_episodes`); overrides ``n_episodes``/``seed``
     :param deterministic: passed to ``predict``
     :param gamma: discount factor of AR
+    :param exploration_rate: epsilon of epsilon-greedy policies (those with an ``exploration_rate``:
+        DQN, HIEM, OptionCritic) for this evaluation, restored afterwards; use it with
+        ``deterministic=False`` (0.05 is the DQN paper's evaluation epsilon). None: leave it
     :return: ``success_rate``, ``avg_steps``, ``avg_min_steps``, ``spl``, ``avg_discounted_return``,
         ``n_episodes``, ``per_target`` (target name -> the same metrics) and ``episodes`` (one dict
         per episode: target, success, steps, min_steps, start_pose). AS/MS are NaN without successes.
@@ -314,5 +319,28 @@ def evaluate(
         episodes = make_episodes(env, n_episodes, seed)
     _check_episode_list(episodes)
     runner = _EpisodeRunner(policy, env, deterministic)
-    records = [runner.run(episode, i) for i, episode in enumerate(episodes)]
+    with exploration(policy, exploration_rate):
+        records = [runner.run(episode, i) for i, episode in enumerate(episodes)]
     return summarize(records, gamma)
+
+
+@contextmanager
+def exploration(policy: Any, epsilon: float | None) -> Iterator[None]:
+    """Set ``policy.exploration_rate`` to ``epsilon`` inside the block, then restore it.
+
+    Policies without an ``exploration_rate`` (A2C, the baselines) and ``epsilon=None`` are left alone.
+
+    :param policy: the policy
+    :param epsilon: the exploration rate inside the block
+    """
+    if epsilon is None or not hasattr(policy, "exploration_rate"):
+        yield
+        return
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"exploration_rate must be in [0, 1], got {epsilon}")
+    previous = policy.exploration_rate
+    policy.exploration_rate = float(epsilon)
+    try:
+        yield
+    finally:
+        policy.exploration_rate = previous

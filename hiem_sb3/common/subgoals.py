@@ -158,7 +158,7 @@ def intrinsic_reward(
     shares: np.ndarray,
     subgoals: np.ndarray,
     subgoal_label_ids: Sequence[int],
-    threshold: float,
+    threshold: float | np.ndarray,
 ) -> np.ndarray:
     """Binary intrinsic reward: 1 where the sub-goal object's share of the image >= threshold.
 
@@ -167,9 +167,28 @@ def intrinsic_reward(
     :param shares: ``(B, n_labels)`` from :func:`label_shares`
     :param subgoals: sub-goal index per env, ``(B,)``
     :param subgoal_label_ids: label id of each object sub-goal
-    :param threshold: share of the image (the env's ``success_threshold`` by default)
+    :param threshold: share of the image, one for all labels or one per label id ``(n_labels,)``
     :return: float32 ``(B,)`` of 0/1
     """
     share = subgoal_shares(shares, subgoals, subgoal_label_ids)
     is_object = np.asarray(subgoals) < len(subgoal_label_ids)
-    return ((share >= threshold) & is_object).astype(np.float32)
+    return ((share >= subgoal_thresholds(threshold, subgoals, subgoal_label_ids)) & is_object).astype(np.float32)
+
+
+def subgoal_thresholds(
+    threshold: float | np.ndarray, subgoals: np.ndarray, subgoal_label_ids: Sequence[int]
+) -> np.ndarray:
+    """The intrinsic threshold of each env's sub-goal (inf for "random" and no sub-goal).
+
+    :param threshold: one share for all labels or one per label id ``(n_labels,)``
+    :param subgoals: sub-goal index per env, ``(B,)``
+    :param subgoal_label_ids: label id of each object sub-goal
+    :return: float32 ``(B,)``
+    """
+    subgoals = np.asarray(subgoals, dtype=np.int64)
+    ids = np.asarray(subgoal_label_ids, dtype=np.int64)
+    is_object = (subgoals >= 0) & (subgoals < len(ids))
+    per_label = np.asarray(threshold, dtype=np.float32)
+    if per_label.ndim == 0:
+        per_label = np.full(int(ids.max()) + 1, per_label, dtype=np.float32)
+    return np.where(is_object, per_label[ids[np.where(is_object, subgoals, 0)]], np.inf).astype(np.float32)

@@ -23,6 +23,7 @@ from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
     intrinsic_reward,
     subgoal_shares,
+    subgoal_thresholds,
     valid_subgoal_mask,
 )
 from hiem_sb3.hiem.policies import (
@@ -31,6 +32,19 @@ from hiem_sb3.hiem.policies import (
     masked_argmax,
     masked_max,
 )
+
+TERMINATION_VALUES = ("greedy", "behaviour")
+
+
+def _as_threshold(value: Any) -> float | np.ndarray:
+    """A validated intrinsic threshold: a float, or float32 per label id (NaN: not known yet)."""
+    if value is None:
+        return float("nan")
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim > 1 or not np.all((arr > 0) & (arr <= 1)):
+        raise ValueError(f"intrinsic_threshold must be a share in (0, 1] or one per label, got {value!r}")
+    return float(arr) if arr.ndim == 0 else arr.astype(np.float32)
+
 
 #: variant name -> (use_termination, fixed alpha or None for the linear schedule)
 VARIANTS: dict[str, tuple[bool, float | None]] = {
@@ -101,11 +115,13 @@ def termination_loss(
     next_valid: th.Tensor,
     weights: th.Tensor,
     margin: float,
+    epsilon: float = 0.0,
 ) -> th.Tensor:
     """Termination objective (equation 5): beta(s', sg) * (Q_h(s', sg) - V(s') + xi), averaged.
 
-    V(s') is the max over valid sub-goals (greedy high level). Gradients flow only through beta:
-    where continuing is worth more than switching (advantage + xi > 0) beta is pushed down.
+    V(s') = (1 - epsilon) max + epsilon mean over the valid sub-goals: the value of the
+    epsilon-greedy high level (epsilon 0: the greedy one, the paper's). Gradients flow only through
+    beta: where continuing is worth more than switching (advantage + xi > 0) beta is pushed down.
 
     :param beta_next: termination probabilities in s' with gradient, ``(B, G)``
     :param q_next: online Q_h(s', .), ``(B, G)`` (detached here)
@@ -113,10 +129,14 @@ def termination_loss(
     :param next_valid: valid sub-goals in s', ``(B, G)``
     :param weights: 1 where the termination head decides (option not ended anyway, episode on)
     :param margin: xi, a small cost of switching (0.005 in the paper)
+    :param epsilon: exploration rate of the high level whose value V is
     """
     sg = subgoals.long().unsqueeze(1)
     q_next = q_next.detach()
-    advantage = q_next.gather(1, sg).squeeze(1) - masked_max(q_next, next_valid) + margin
+    valid = next_valid.float()
+    mean = (q_next * valid).sum(1) / valid.sum(1).clamp(min=1.0)
+    value = (1.0 - epsilon) * masked_max(q_next, next_valid) + epsilon * mean
+    advantage = q_next.gather(1, sg).squeeze(1) - value + margin
     beta = beta_next.gather(1, sg).squeeze(1)
     return (beta * advantage * weights).sum() / weights.sum().clamp(min=1.0)
 
@@ -160,8 +180,13 @@ class HIEM(OffPolicyAlgorithm):
     :param fixed_alpha: constant alpha instead of the schedule (overrides the variant)
     :param max_option_steps: atomic actions after which an option ends (25)
     :param termination_margin: xi of the termination loss (0.005)
-    :param intrinsic_threshold: sub-goal share of the image giving intrinsic reward
-        (default: the env's ``success_threshold``)
+    :param termination_value: V(s') of the termination advantage: "greedy" (max over valid
+        sub-goals, the paper's) or "behaviour" (the epsilon-greedy high level's expectation)
+    :param intrinsic_threshold: sub-goal share of the image giving intrinsic reward, one for all
+        labels or one per label id (default: from ``approach_share`` and ``approach_fraction``)
+    :param approach_share: the default intrinsic threshold's cap
+    :param approach_fraction: the default intrinsic threshold's share of the largest image
+        share each label reaches in the env (``label_best_shares``)
     :param max_grad_norm: gradient norm clipping of each network (40)
     :param num_threads: calls ``torch.set_num_threads`` (process-wide) at construction: None
         (auto) = 1 thread unless OMP_NUM_THREADS / MKL_NUM_THREADS is set; 0 = leave torch alone
@@ -209,7 +234,10 @@ class HIEM(OffPolicyAlgorithm):
         fixed_alpha: float | None = None,
         max_option_steps: int = 25,
         termination_margin: float = 0.005,
-        intrinsic_threshold: float | None = None,
+        termination_value: str = "greedy",
+        intrinsic_threshold: float | np.ndarray | None = None,
+        approach_share: float = 0.05,
+        approach_fraction: float = 0.6,
         max_grad_norm: float = 40.0,
         num_threads: int | None = None,
         stats_window_size: int = 100,
@@ -266,12 +294,19 @@ class HIEM(OffPolicyAlgorithm):
         self.alpha_fraction = alpha_fraction
         self.max_option_steps = max_option_steps
         self.termination_margin = termination_margin
+        self.approach_share = approach_share
+        self.approach_fraction = approach_fraction
         self.max_grad_norm = max_grad_norm
         self.exploration_rate = exploration_initial_eps
         self.alpha = self._alpha_at(1.0)
+        self.termination_value = termination_value
+        if termination_value not in TERMINATION_VALUES:
+            raise ValueError(
+                f"unknown termination_value {termination_value!r}; valid values: {', '.join(TERMINATION_VALUES)}"
+            )
         if intrinsic_threshold is None and _init_setup_model:
-            intrinsic_threshold = self._env_success_threshold()
-        self.intrinsic_threshold = float("nan") if intrinsic_threshold is None else float(intrinsic_threshold)
+            intrinsic_threshold = self._env_intrinsic_threshold()
+        self.intrinsic_threshold: float | np.ndarray = _as_threshold(intrinsic_threshold)
         if _init_setup_model:
             self._setup_model()
 
@@ -286,15 +321,27 @@ class HIEM(OffPolicyAlgorithm):
         """Whether the extrinsic Q_l^e is ever used (alpha can be < 1), hence trained."""
         return self.fixed_alpha is None or self.fixed_alpha < 1.0
 
-    def _env_success_threshold(self) -> float:
+    def _env_intrinsic_threshold(self) -> float | np.ndarray:
+        """ "Reached" = the share an object covers when the robot stands close to it.
+
+        Per label: ``approach_fraction`` of the largest share the label reaches in the scene,
+        at most ``approach_share``, from the env's ``label_best_shares`` where it has them;
+        otherwise the env's ``success_threshold``.
+        """
         if self.env is not None:
+            try:
+                best = np.asarray(self.env.get_attr("label_best_shares")[0], dtype=np.float32)
+                per_label = np.minimum(self.approach_share, self.approach_fraction * best)
+                return np.where(best > 0, per_label, self.approach_share).astype(np.float32)
+            except AttributeError:
+                pass
             try:
                 return float(self.env.get_attr("success_threshold")[0])
             except AttributeError:
                 pass
         raise ValueError(
-            "intrinsic_threshold was not given and the env has no `success_threshold` attribute: "
-            "pass intrinsic_threshold=<share of the image>"
+            "intrinsic_threshold was not given and the env has neither `label_best_shares` nor "
+            "`success_threshold`: pass intrinsic_threshold=<share of the image>"
         )
 
     def _setup_model(self) -> None:
@@ -308,6 +355,11 @@ class HIEM(OffPolicyAlgorithm):
         self.resolution = self.policy.resolution
         self.history = self.policy.history
         self.n_labels = self.policy.n_labels
+        if np.ndim(self.intrinsic_threshold) == 1 and len(self.intrinsic_threshold) != self.n_labels:  # type: ignore[arg-type]
+            raise ValueError(
+                f"intrinsic_threshold has {len(self.intrinsic_threshold)} entries; "  # type: ignore[arg-type]
+                f"it needs one per label ({self.n_labels})"
+            )
         self.subgoal_label_ids = self.policy.subgoal_label_ids
         self.n_subgoals = self.policy.n_subgoals
         self.random_subgoal = self.policy.random_subgoal
@@ -383,7 +435,7 @@ class HIEM(OffPolicyAlgorithm):
         """Option ends not decided by the termination head: reached, lost from view, too long."""
         is_object = (subgoal >= 0) & (subgoal != self.random_subgoal)
         share = subgoal_shares(shares, np.maximum(subgoal, 0), self.subgoal_label_ids)
-        reached = is_object & (share >= self.intrinsic_threshold)
+        reached = is_object & (share >= subgoal_thresholds(self.intrinsic_threshold, subgoal, self.subgoal_label_ids))
         lost = is_object & (share <= 0.0)
         too_long = (subgoal >= 0) & (option_steps >= self.max_option_steps)
         return reached, lost, reached | lost | too_long
@@ -730,6 +782,7 @@ class HIEM(OffPolicyAlgorithm):
                 data.next_valid,
                 weights,
                 self.termination_margin,
+                self.exploration_rate if self.termination_value == "behaviour" else 0.0,
             )
         else:
             losses["termination_loss"] = zero
