@@ -72,12 +72,15 @@ class MethodSpec:
     :param kind: "oracle", "random", "a2c", "dqn", "oc" or "hiem"
     :param timesteps: training budget in environment steps (0 for the untrained rows)
     :param kwargs: extra constructor arguments of the algorithm
+    :param perception: train and evaluate on segmentation and depth predicted from RGB by the
+        packaged perception network (:class:`hiem_envs.perception.PredictedPerception`)
     """
 
     label: str
     kind: str
     timesteps: int = 0
     kwargs: dict[str, Any] = field(default_factory=dict)
+    perception: bool = False
 
 
 @dataclass(frozen=True)
@@ -145,14 +148,17 @@ def _rows(learned_steps: int) -> dict[str, MethodSpec]:
         "hiem-low": MethodSpec("HIEM-low", "hiem", learned_steps, {"variant": "hiem-low"}),
         "hiem-term": MethodSpec("HIEM-term", "hiem", learned_steps, {"variant": "hiem-term"}),
         "hiem": MethodSpec("HIEM", "hiem", learned_steps, {"variant": "hiem"}),
+        # not in the paper's table: HIEM on predicted instead of ground-truth perception
+        "hiem-perception": MethodSpec(
+            "HIEM, predicted perception", "hiem", learned_steps, {"variant": "hiem"}, perception=True
+        ),
     }
 
 
-#: The full run: every learned row gets the same budget of 75k environment steps. Measured on
-#: 2 shared CPU cores, one torch thread: HIEM ~87 steps/s, DQN ~120, OC ~157, A2C (4 envs) ~1000,
-#: so about 90 minutes of training (72 of them the five HIEM-family rows) plus at most ~15 minutes
-#: of evaluations (1-1.3 ms per evaluation step): 1 h 45 min or less in total.
-FULL = Settings(methods=_rows(75_000))
+#: The full run: every learned row gets the same budget of 100k environment steps. With
+#: ``--jobs 2`` on 2 CPU cores (one torch thread per process: HIEM ~90-110 steps/s, DQN ~120,
+#: OC ~150, A2C with 4 envs ~1000) that is about 65 minutes of training plus ~10 of evaluations.
+FULL = Settings(methods=_rows(100_000))
 
 #: Smoke test: the one-room studio, tiny budgets, few and short episodes (a minute or two).
 QUICK = replace(
@@ -174,13 +180,18 @@ FIGURE_METHODS = ("dqn", "h-dqn", "hiem-low", "hiem")
 
 
 # ----------------------------------------------------------------------------- envs and models
-def make_env(settings: Settings, kind: str) -> gym.Env:
+def make_env(settings: Settings, kind: str, perception: bool = False) -> gym.Env:
     """An env for ``kind``: DQN and A2C get HIEM's inputs with a 4-frame history (the others stack themselves).
 
     :param settings: the run's settings
     :param kind: the method kind
+    :param perception: segmentation and depth predicted from RGB instead of ground truth
     """
     env = gym.make("ObjectSearch-v0", scene=settings.scene, max_episode_steps=settings.max_episode_steps)
+    if perception:
+        from hiem_envs.perception import PredictedPerception
+
+        env = PredictedPerception(env)
     return wrap_history(env) if kind in ("dqn", "a2c") else env
 
 
@@ -338,14 +349,14 @@ def run_method(
     print(
         f"{spec.label}: training {spec.timesteps} steps" if spec.timesteps else f"{spec.label}: evaluating", flush=True
     )
-    eval_env = make_env(settings, spec.kind)
-    train_env = eval_env if spec.kind in ("oracle", "random") else make_env(settings, spec.kind)
+    eval_env = make_env(settings, spec.kind, spec.perception)
+    train_env = eval_env if spec.kind in ("oracle", "random") else make_env(settings, spec.kind, spec.perception)
     model = build_model(spec, settings, train_env)
     curve: list[dict[str, Any]] = []
     train_wall = 0.0
     if spec.timesteps > 0:
         eval_cb = ObjectSearchEvalCallback(
-            make_env(settings, spec.kind),
+            make_env(settings, spec.kind, spec.perception),
             eval_freq=settings.eval_freq,
             episodes=episodes[: settings.n_curve_episodes],
             log_path=folder,
@@ -375,6 +386,7 @@ def run_method(
             "key": key,
             "label": spec.label,
             "kind": spec.kind,
+            "perception": "predicted" if spec.perception else "ground truth",
             "timesteps": spec.timesteps,
             "train_wall_s": train_wall,
             "eval_wall_s": eval_wall,

@@ -31,10 +31,12 @@ def check_png(path: Path) -> None:
 def test_settings_in_one_place() -> None:
     assert list(FULL.methods) == [
         "oracle", "random", "a2c", "dqn", "oc", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem",
+        "hiem-perception",
     ]  # fmt: skip
     assert FULL.scene == "apartment" and FULL.n_eval_episodes == 100 and FULL.max_episode_steps == 500
     learned = [m.timesteps for m in FULL.methods.values() if m.kind not in ("oracle", "random")]
-    assert len(learned) == 8 and all(t > 0 for t in learned)
+    assert len(learned) == 9 and all(t > 0 for t in learned)
+    assert [k for k, m in FULL.methods.items() if m.perception] == ["hiem-perception"]
     assert all(m.timesteps <= 2_000 for m in QUICK.methods.values())
 
 
@@ -52,6 +54,7 @@ def test_quick_every_row_trains_evaluates_and_lands_in_the_table(quick_run: tupl
             assert (out / "methods" / key / "model.zip").exists()
             assert row["curve"] and row["curve"][-1]["timesteps"] <= spec.timesteps
             assert row["train_wall_s"] > 0
+        assert row["perception"] == ("predicted" if spec.perception else "ground truth")
     oracle = results["results"]["oracle"]["metrics"]
     assert oracle["success_rate"] == 1.0 and oracle["spl"] == 1.0
     assert len(json.loads((out / "episodes.json").read_text())["episodes"]) == QUICK.n_eval_episodes
