@@ -21,6 +21,7 @@ import numpy as np
 import hiem_envs  # registers ObjectSearch-v0
 from hiem_envs.viz import save_png
 from hiem_sb3 import HIEM, OraclePolicy, RandomPolicy, evaluate, make_episodes
+from hiem_sb3.common.evaluation import exploration
 
 
 def _row(name: str, r: dict) -> str:
@@ -74,9 +75,10 @@ def studio_hiem(out_dir: Path, steps: int, episodes: int, seed: int) -> None:
     print(_row("Oracle (privileged)", evaluate(OraclePolicy(eval_env), eval_env, episodes=fixed)))
     print(_row("Random", evaluate(RandomPolicy(eval_env, seed=seed), eval_env, episodes=fixed)))
     print(_row("HIEM, greedy", evaluate(model, eval_env, episodes=fixed, deterministic=True)))
-    model.exploration_rate = 0.05  # the DQN evaluation protocol: epsilon 0.05 at both levels
-    print(_row("HIEM, epsilon 0.05", evaluate(model, eval_env, episodes=fixed, deterministic=False)))
-    _draw_trajectory(model, eval_env, fixed[0], out_dir / "studio_hiem_trajectory.png")
+    # the DQN evaluation protocol: epsilon 0.05 at both levels
+    with exploration(model, 0.05):
+        print(_row("HIEM, epsilon 0.05", evaluate(model, eval_env, episodes=fixed, deterministic=False)))
+        _draw_trajectory(model, eval_env, fixed[0], out_dir / "studio_hiem_trajectory.png")
 
 
 def _draw_trajectory(model: HIEM, env: gym.Env, episode, path: Path) -> None:  # type: ignore[no-untyped-def]

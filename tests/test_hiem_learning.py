@@ -48,7 +48,7 @@ def approach_rate(model: HIEM, use_proxy: bool, n_starts: int = 150, seed: int =
             state = model._push(state, frame, frame_shares > 0, start)
             start = np.array([False])
             if use_proxy:
-                seg, depth = model._as_tensors(state)
+                seg, depth = model._as_tensors(state.seg, state.depth)
                 channel = model.policy.subgoal_channel(seg, th.tensor([subgoal]))
                 with th.no_grad():
                     action = int(model.policy.proxy(channel, depth).argmax())

@@ -4,21 +4,19 @@ from __future__ import annotations
 
 import zlib
 from collections import deque
-from copy import deepcopy
 from typing import Any, ClassVar, NamedTuple, Self
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
-from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of, push_frame
+from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
     intrinsic_reward,
@@ -141,7 +139,7 @@ def termination_loss(
     return (beta * advantage * weights).sum() / weights.sum().clamp(min=1.0)
 
 
-class HIEM(OffPolicyAlgorithm):
+class HIEM(ObjectSearchOffPolicyAlgorithm):
     """Hierarchical policy with Intrinsic-Extrinsic Modelling for object search.
 
     Paper: Ye & Yang, "Efficient Robotic Object Search via HIEM: Hierarchical Policy Learning
@@ -205,7 +203,6 @@ class HIEM(OffPolicyAlgorithm):
         "MultiInputPolicy": HIEMPolicy,
     }
     policy: HIEMPolicy
-    replay_buffer: HIEMReplayBuffer  # type: ignore[assignment]
     exploration_schedule: Schedule
 
     def __init__(
@@ -252,9 +249,6 @@ class HIEM(OffPolicyAlgorithm):
             raise ValueError(f"unknown HIEM variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
         if fixed_alpha is not None and not 0.0 <= fixed_alpha <= 1.0:
             raise ValueError(f"fixed_alpha must be in [0, 1] or None, got {fixed_alpha}")
-        configure_threads(num_threads)
-        if isinstance(policy, str):  # SB3 refuses "CnnPolicy" strings for Dict spaces
-            policy = self._get_policy_from_name(policy)  # type: ignore[assignment]
         super().__init__(
             policy,
             env,
@@ -266,18 +260,15 @@ class HIEM(OffPolicyAlgorithm):
             gamma,
             train_freq,
             gradient_steps,
-            action_noise=None,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            sde_support=False,
-            support_multi_env=True,
-            supported_action_spaces=(spaces.Discrete,),
+            replay_buffer_class,
+            replay_buffer_kwargs,
+            num_threads,
+            stats_window_size,
+            tensorboard_log,
+            policy_kwargs,
+            verbose,
+            seed,
+            device,
         )
         if _init_setup_model:  # on load the spaces and the threshold come from the saved model
             check_object_search_space(self.observation_space)
@@ -352,9 +343,7 @@ class HIEM(OffPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **kwargs
         )
         self.policy = self.policy.to(self.device)
-        self.resolution = self.policy.resolution
-        self.history = self.policy.history
-        self.n_labels = self.policy.n_labels
+        self._setup_replay(self.policy.n_subgoals)
         if np.ndim(self.intrinsic_threshold) == 1 and len(self.intrinsic_threshold) != self.n_labels:  # type: ignore[arg-type]
             raise ValueError(
                 f"intrinsic_threshold has {len(self.intrinsic_threshold)} entries; "  # type: ignore[arg-type]
@@ -363,25 +352,6 @@ class HIEM(OffPolicyAlgorithm):
         self.subgoal_label_ids = self.policy.subgoal_label_ids
         self.n_subgoals = self.policy.n_subgoals
         self.random_subgoal = self.policy.random_subgoal
-        self.max_depth = max_depth_of(self.observation_space)
-        if self.replay_buffer_class is None:
-            self.replay_buffer_class = HIEMReplayBuffer
-        if self.replay_buffer is None:
-            buffer_kwargs = {
-                "resolution": self.resolution,
-                "history": self.history,
-                "n_subgoals": self.n_subgoals,
-                **self.replay_buffer_kwargs,
-            }
-            self.replay_buffer = self.replay_buffer_class(  # type: ignore[assignment]
-                self.buffer_size,
-                self.observation_space,
-                self.action_space,
-                device=self.device,
-                n_envs=self.n_envs,
-                **buffer_kwargs,
-            )
-        self._convert_train_freq()
         self.exploration_schedule = LinearSchedule(
             self.exploration_initial_eps,
             self.exploration_final_eps,
@@ -405,10 +375,6 @@ class HIEM(OffPolicyAlgorithm):
         return self.alpha_initial + done * (self.alpha_final - self.alpha_initial)
 
     # --------------------------------------------------------------- observations
-    def _frame(self, obs: dict[str, np.ndarray]) -> tuple[HIEMFrame, np.ndarray]:
-        """Downsampled uint8 frame of a batched raw observation, and full-resolution label shares."""
-        return make_frame(obs, self.n_labels, self.resolution, self.max_depth)
-
     def initial_state(self, n_envs: int = 1) -> HIEMState:
         """An empty hierarchy state for ``n_envs`` envs (``predict`` makes one when ``state=None``)."""
         t, r, n_labels = self.history, self.resolution, self.n_labels
@@ -425,11 +391,6 @@ class HIEM(OffPolicyAlgorithm):
     def _push(state: HIEMState, frame: HIEMFrame, visible: np.ndarray, starts: np.ndarray) -> HIEMState:
         # Roll the history by one frame; an episode's first frame fills the whole history.
         return HIEMState(*push_frame(state, frame, visible, starts))
-
-    def _as_tensors(self, state: HIEMState) -> tuple[th.Tensor, th.Tensor]:
-        seg = th.as_tensor(state.seg, device=self.device).float().div_(255.0)
-        depth = th.as_tensor(state.depth, device=self.device).float().div_(255.0)
-        return seg, depth
 
     def _forced_end(self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray) -> tuple[np.ndarray, ...]:
         """Option ends not decided by the termination head: reached, lost from view, too long."""
@@ -460,7 +421,7 @@ class HIEM(OffPolicyAlgorithm):
         running = subgoal >= 0
         reached, _, forced = self._forced_end(shares, subgoal, option_steps)
         ended = running & forced
-        seg, depth = self._as_tensors(state)
+        seg, depth = self._as_tensors(state.seg, state.depth)
         target = th.as_tensor(frame.target, device=self.device)
 
         need_high = (~running | ended).any() or (self.use_termination and running.any())
@@ -551,17 +512,7 @@ class HIEM(OffPolicyAlgorithm):
         :param deterministic: greedy actions
         :return: actions and the new :class:`HIEMState`
         """
-        if not isinstance(observation, dict) or "segmentation" not in observation:
-            raise ValueError("HIEM.predict needs the ObjectSearch-v0 dict observation")
-        vectorized = np.asarray(observation["segmentation"]).ndim == 3
-        obs = observation if vectorized else {k: np.asarray(v)[None] for k, v in observation.items()}
-        n = np.asarray(obs["segmentation"]).shape[0]
-        if state is None:
-            hstate = self.initial_state(n)
-            starts = np.ones(n, dtype=bool)
-        else:
-            hstate = HIEMState(*(np.array(s, copy=True) for s in state))
-            starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool)
+        obs, hstate, starts, vectorized = self._predict_inputs(observation, state, episode_start, HIEMState)
         actions, hstate = self._hierarchy_step(
             obs,
             hstate,
@@ -597,21 +548,6 @@ class HIEM(OffPolicyAlgorithm):
             return f"label_{label}"
 
     # -------------------------------------------------------- rollout collection
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> tuple[int, Any]:
-        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        if reset_num_timesteps or self._train_state is None:
-            self._train_state = self.initial_state(self.n_envs)
-            self._episode_starts = np.ones(self.n_envs, dtype=bool)
-            self.replay_buffer._episode_start[:] = True
-        return result
-
     def _sample_action(
         self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -650,18 +586,12 @@ class HIEM(OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         assert isinstance(new_obs, dict) and self._train_state is not None
-        next_obs = deepcopy(new_obs)
-        for i, done in enumerate(dones):
-            if done and infos[i].get("terminal_observation") is not None:
-                for key in next_obs:
-                    next_obs[key][i] = infos[i]["terminal_observation"][key]
-        frame, shares = self._frame(next_obs)
+        frame, shares = self._frame(self._next_observations(new_obs, dones, infos))
         cache = self._step_cache
         subgoal = cache["subgoal"]
         visible_next = np.concatenate([self._train_state.visible[:, 1:], (shares > 0)[:, None]], axis=1)
         reached, lost, forced = self._forced_end(shares, subgoal, cache["option_steps"])
-        truncated = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
-        terminated = np.asarray(dones, dtype=bool) & ~truncated
+        terminated = self._terminated(dones, infos)
         assert isinstance(replay_buffer, HIEMReplayBuffer)
         replay_buffer.add(
             cache["frame"],
@@ -807,9 +737,6 @@ class HIEM(OffPolicyAlgorithm):
         return losses
 
     # --------------------------------------------------------------- save / load
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_train_state", "_step_cache"]
-
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [
             "policy",

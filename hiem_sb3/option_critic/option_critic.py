@@ -3,21 +3,19 @@
 from __future__ import annotations
 
 from collections import deque
-from copy import deepcopy
 from typing import Any, ClassVar, NamedTuple, Self
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
-from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of, push_frame
+from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
 from hiem_sb3.hiem.policies import check_object_search_space
 from hiem_sb3.option_critic.policies import OptionCriticPolicy
 
@@ -114,7 +112,7 @@ def intra_option_policy_loss(
     return loss, entropy.mean()
 
 
-class OptionCritic(OffPolicyAlgorithm):
+class OptionCritic(ObjectSearchOffPolicyAlgorithm):
     """Option-Critic: options with learned intra-option policies and terminations, end to end.
 
     Paper: Bacon, Harb & Precup, "The Option-Critic Architecture", AAAI 2017,
@@ -165,7 +163,6 @@ class OptionCritic(OffPolicyAlgorithm):
         "MultiInputPolicy": OptionCriticPolicy,
     }
     policy: OptionCriticPolicy
-    replay_buffer: HIEMReplayBuffer  # type: ignore[assignment]
     exploration_schedule: Schedule
 
     def __init__(
@@ -212,9 +209,6 @@ class OptionCritic(OffPolicyAlgorithm):
             raise ValueError(f"entropy_coef and termination_reg must be >= 0, got {entropy_coef}, {termination_reg}")
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
-        configure_threads(num_threads)
-        if isinstance(policy, str):  # SB3 refuses "CnnPolicy" strings for Dict spaces
-            policy = self._get_policy_from_name(policy)  # type: ignore[assignment]
         super().__init__(
             policy,
             env,
@@ -226,18 +220,15 @@ class OptionCritic(OffPolicyAlgorithm):
             gamma,
             train_freq,
             gradient_steps,
-            action_noise=None,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            sde_support=False,
-            support_multi_env=True,
-            supported_action_spaces=(spaces.Discrete,),
+            replay_buffer_class,
+            replay_buffer_kwargs,
+            num_threads,
+            stats_window_size,
+            tensorboard_log,
+            policy_kwargs,
+            verbose,
+            seed,
+            device,
         )
         if getattr(self, "observation_space", None) is not None:
             try:
@@ -265,28 +256,7 @@ class OptionCritic(OffPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **kwargs
         )
         self.policy = self.policy.to(self.device)
-        self.resolution = self.policy.resolution
-        self.history = self.policy.history
-        self.n_labels = self.policy.n_labels
-        self.max_depth = max_depth_of(self.observation_space)
-        if self.replay_buffer_class is None:
-            self.replay_buffer_class = HIEMReplayBuffer
-        if self.replay_buffer is None:
-            buffer_kwargs = {
-                "resolution": self.resolution,
-                "history": self.history,
-                "n_subgoals": self.n_options,  # the buffer's "sub-goal" column holds the option
-                **self.replay_buffer_kwargs,
-            }
-            self.replay_buffer = self.replay_buffer_class(  # type: ignore[assignment]
-                self.buffer_size,
-                self.observation_space,
-                self.action_space,
-                device=self.device,
-                n_envs=self.n_envs,
-                **buffer_kwargs,
-            )
-        self._convert_train_freq()
+        self._setup_replay(self.n_options)  # the buffer's "sub-goal" column holds the option
         self.exploration_schedule = LinearSchedule(
             self.exploration_initial_eps, self.exploration_final_eps, self.exploration_fraction
         )
@@ -314,20 +284,10 @@ class OptionCritic(OffPolicyAlgorithm):
             visible=np.zeros((n_envs, t, n_labels), dtype=bool),
         )
 
-    def _frame(self, obs: dict[str, np.ndarray]) -> tuple[HIEMFrame, np.ndarray]:
-        # HIEM's input processing (downsampled per-label maps, depth, target) and label shares
-        return make_frame(obs, self.n_labels, self.resolution, self.max_depth)
-
     @staticmethod
     def _push(state: OptionCriticState, frame: HIEMFrame, shares: np.ndarray, starts: np.ndarray) -> OptionCriticState:
         # HIEM's frame history: roll by one frame, an episode's first frame fills the history
         return OptionCriticState(*push_frame(state, frame, shares > 0, starts))
-
-    def _tensors(self, seg: np.ndarray, depth: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
-        return (
-            th.as_tensor(seg, device=self.device).float().div_(255.0),
-            th.as_tensor(depth, device=self.device).float().div_(255.0),
-        )
 
     # ------------------------------------------------------------------- acting
     def _step(
@@ -344,7 +304,7 @@ class OptionCritic(OffPolicyAlgorithm):
         state = self._push(state, frame, shares, np.asarray(episode_start, dtype=bool))
         option, option_steps = state.option, state.option_steps
         n = len(option)
-        seg, depth = self._tensors(state.seg, state.depth)
+        seg, depth = self._as_tensors(state.seg, state.depth)
         with th.no_grad():
             q, beta, logits = self.policy.net(seg, depth, th.as_tensor(frame.target, device=self.device))
         running = option >= 0
@@ -388,35 +348,14 @@ class OptionCritic(OffPolicyAlgorithm):
         :param deterministic: greedy choices
         :return: actions and the new :class:`OptionCriticState`
         """
-        if not isinstance(observation, dict) or "segmentation" not in observation:
-            raise ValueError("OptionCritic.predict needs the ObjectSearch-v0 dict observation")
-        vectorized = np.asarray(observation["segmentation"]).ndim == 3
-        obs = observation if vectorized else {k: np.asarray(v)[None] for k, v in observation.items()}
-        n = np.asarray(obs["segmentation"]).shape[0]
-        if state is None:
-            ostate, starts = self.initial_state(n), np.ones(n, dtype=bool)
-        else:
-            ostate = OptionCriticState(*(np.array(s, copy=True) for s in state))
-            starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool)
+        obs, ostate, starts, vectorized = self._predict_inputs(observation, state, episode_start, OptionCriticState)
         actions, ostate = self._step(obs, ostate, starts, deterministic, epsilon=self.exploration_rate)
         return (actions if vectorized else actions[0]), ostate
 
     # -------------------------------------------------------- rollout collection
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> tuple[int, Any]:
-        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        if reset_num_timesteps or self._train_state is None:
-            self._train_state = self.initial_state(self.n_envs)
-            self._episode_starts = np.ones(self.n_envs, dtype=bool)
-            self.replay_buffer._episode_start[:] = True
-            self._fresh = []
-        return result
+    def _reset_training_state(self) -> None:
+        super()._reset_training_state()
+        self._fresh = []
 
     def _sample_action(
         self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
@@ -451,15 +390,9 @@ class OptionCritic(OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         assert isinstance(new_obs, dict) and isinstance(replay_buffer, HIEMReplayBuffer)
-        next_obs = deepcopy(new_obs)
-        for i, done in enumerate(dones):
-            if done and infos[i].get("terminal_observation") is not None:
-                for key in next_obs:
-                    next_obs[key][i] = infos[i]["terminal_observation"][key]
-        frame, _ = self._frame(next_obs)
+        frame, _ = self._frame(self._next_observations(new_obs, dones, infos))
         cache, n = self._step_cache, self.n_envs
-        truncated = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
-        terminated = np.asarray(dones, dtype=bool) & ~truncated
+        terminated = self._terminated(dones, infos)
         replay_buffer.add(
             cache["frame"],
             frame,
@@ -524,8 +457,8 @@ class OptionCritic(OffPolicyAlgorithm):
             np.concatenate(column) for column in zip(*self._fresh, strict=True)
         )
         self._fresh = []
-        seg_t, depth_t = self._tensors(seg, depth)
-        next_seg_t, next_depth_t = self._tensors(next_seg, next_depth)
+        seg_t, depth_t = self._as_tensors(seg, depth)
+        next_seg_t, next_depth_t = self._as_tensors(next_seg, next_depth)
 
         def t(a: np.ndarray, dtype: th.dtype) -> th.Tensor:
             return th.as_tensor(a, device=self.device).to(dtype)
@@ -599,7 +532,7 @@ class OptionCritic(OffPolicyAlgorithm):
 
     # --------------------------------------------------------------- save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_train_state", "_step_cache", "_fresh"]
+        return [*super()._excluded_save_params(), "_fresh"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

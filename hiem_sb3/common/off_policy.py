@@ -1,0 +1,227 @@
+"""What HIEM and OptionCritic share: an SB3 off-policy algorithm on ObjectSearch-v0's dict inputs."""
+
+from __future__ import annotations
+
+from copy import deepcopy
+from typing import Any, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
+from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of
+
+StateT = TypeVar("StateT", bound=tuple[Any, ...])
+
+
+class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
+    """Base of :class:`~hiem_sb3.HIEM` and :class:`~hiem_sb3.OptionCritic`.
+
+    Both read the ``segmentation``, ``depth`` and ``target`` observations, downsample them to
+    per-label maps (:func:`~hiem_sb3.common.frames.make_frame`), keep a frame history in the
+    ``state`` that ``predict`` returns, and store frames once in a :class:`HIEMReplayBuffer`.
+    Subclasses build their policy in ``_setup_model`` and then call :meth:`_setup_replay`.
+
+    :param policy: policy class or alias (resolved here: SB3 refuses "CnnPolicy" for Dict spaces)
+    :param env: the env (or VecEnv, or its registered id)
+    :param learning_rate: learning rate, constant or schedule
+    :param buffer_size: replay capacity in transitions per env
+    :param learning_starts: env steps before the first update
+    :param batch_size: minibatch size
+    :param tau: soft update coefficient of the target networks (1 = hard copy)
+    :param gamma: discount factor
+    :param train_freq: update every ``train_freq`` steps or ``(n, "episode")``
+    :param gradient_steps: gradient steps per update
+    :param replay_buffer_class: replay buffer class (default :class:`HIEMReplayBuffer`)
+    :param replay_buffer_kwargs: extra replay buffer arguments
+    :param num_threads: ``torch.set_num_threads`` at construction (see
+        :func:`~hiem_sb3.common.frames.configure_threads`)
+    :param stats_window_size: window of the rollout statistics
+    :param tensorboard_log: log directory for TensorBoard
+    :param policy_kwargs: policy arguments
+    :param verbose: 0 none, 1 info, 2 debug
+    :param seed: random seed
+    :param device: torch device
+    """
+
+    replay_buffer: HIEMReplayBuffer  # type: ignore[assignment]
+    resolution: int
+    history: int
+    n_labels: int
+    max_depth: float
+
+    def __init__(
+        self,
+        policy: str | type[BasePolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule,
+        buffer_size: int,
+        learning_starts: int,
+        batch_size: int,
+        tau: float,
+        gamma: float,
+        train_freq: int | tuple[int, str],
+        gradient_steps: int,
+        replay_buffer_class: type[ReplayBuffer] | None,
+        replay_buffer_kwargs: dict[str, Any] | None,
+        num_threads: int | None,
+        stats_window_size: int,
+        tensorboard_log: str | None,
+        policy_kwargs: dict[str, Any] | None,
+        verbose: int,
+        seed: int | None,
+        device: th.device | str,
+    ) -> None:
+        configure_threads(num_threads)
+        if isinstance(policy, str):
+            policy = self._get_policy_from_name(policy)
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise=None,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            support_multi_env=True,
+            supported_action_spaces=(spaces.Discrete,),
+        )
+        self._train_state: Any = None  # the training loop's hierarchy (a predict state)
+        self._step_cache: dict[str, Any] = {}  # what _sample_action hands to _store_transition
+
+    # ------------------------------------------------------------------ set-up
+    def _setup_replay(self, n_subgoals: int) -> None:
+        """Read the input sizes off the built policy and make the replay buffer.
+
+        :param n_subgoals: values of the buffer's sub-goal column (HIEM's sub-goals, OC's options)
+        """
+        self.resolution = int(self.policy.resolution)  # type: ignore[arg-type]
+        self.history = int(self.policy.history)  # type: ignore[arg-type]
+        self.n_labels = int(self.policy.n_labels)  # type: ignore[arg-type]
+        self.max_depth = max_depth_of(self.observation_space)
+        if self.replay_buffer_class is None:
+            self.replay_buffer_class = HIEMReplayBuffer
+        if self.replay_buffer is None:
+            buffer_kwargs = {
+                "resolution": self.resolution,
+                "history": self.history,
+                "n_subgoals": n_subgoals,
+                **self.replay_buffer_kwargs,
+            }
+            self.replay_buffer = self.replay_buffer_class(  # type: ignore[assignment]
+                self.buffer_size,
+                self.observation_space,
+                self.action_space,
+                device=self.device,
+                n_envs=self.n_envs,
+                **buffer_kwargs,
+            )
+        self._convert_train_freq()
+
+    def initial_state(self, n_envs: int = 1) -> Any:
+        """An empty ``predict`` state for ``n_envs`` envs (``predict`` makes one when ``state=None``).
+
+        :param n_envs: number of envs
+        """
+        raise NotImplementedError
+
+    def _reset_training_state(self) -> None:
+        """Start the training loop's hierarchy afresh (on ``learn(reset_num_timesteps=True)``)."""
+        self._train_state = self.initial_state(self.n_envs)
+        self._episode_starts = np.ones(self.n_envs, dtype=bool)
+        self.replay_buffer._episode_start[:] = True
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, Any]:
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if reset_num_timesteps or self._train_state is None:
+            self._reset_training_state()
+        return result
+
+    # --------------------------------------------------------------- observations
+    def _frame(self, obs: dict[str, np.ndarray]) -> tuple[HIEMFrame, np.ndarray]:
+        """Downsampled uint8 frame of a batched raw observation, and full-resolution label shares."""
+        return make_frame(obs, self.n_labels, self.resolution, self.max_depth)
+
+    def _as_tensors(self, seg: np.ndarray, depth: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
+        """uint8 frame histories as float tensors in [0, 1]."""
+        return (
+            th.as_tensor(seg, device=self.device).float().div_(255.0),
+            th.as_tensor(depth, device=self.device).float().div_(255.0),
+        )
+
+    def _predict_inputs(
+        self,
+        observation: dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None,
+        episode_start: np.ndarray | None,
+        state_class: type[StateT],
+    ) -> tuple[dict[str, np.ndarray], StateT, np.ndarray, bool]:
+        """``predict``'s inputs as a batch: observations, a copied state, episode starts, whether batched.
+
+        :param observation: one raw ObjectSearch-v0 observation or a VecEnv batch
+        :param state: the state ``predict`` returned last (None at the start)
+        :param episode_start: per env, whether ``observation`` starts an episode
+        :param state_class: the algorithm's state tuple
+        """
+        if not isinstance(observation, dict) or "segmentation" not in observation:
+            raise ValueError(f"{type(self).__name__}.predict needs the ObjectSearch-v0 dict observation")
+        vectorized = np.asarray(observation["segmentation"]).ndim == 3
+        obs = observation if vectorized else {k: np.asarray(v)[None] for k, v in observation.items()}
+        n = np.asarray(obs["segmentation"]).shape[0]
+        if state is None:
+            return obs, self.initial_state(n), np.ones(n, dtype=bool), vectorized
+        copied = state_class(*(np.array(s, copy=True) for s in state))
+        starts = np.zeros(n, dtype=bool) if episode_start is None else np.asarray(episode_start, dtype=bool)
+        return obs, copied, starts, vectorized
+
+    @staticmethod
+    def _next_observations(
+        new_obs: dict[str, np.ndarray], dones: np.ndarray, infos: list[dict[str, Any]]
+    ) -> dict[str, np.ndarray]:
+        """The observations that followed each action: a VecEnv's terminal observation where an episode ended.
+
+        :param new_obs: the VecEnv's observations (reset ones where ``dones``)
+        :param dones: per env, whether its episode ended
+        :param infos: the VecEnv's infos
+        """
+        next_obs = deepcopy(new_obs)
+        for i, done in enumerate(dones):
+            if done and infos[i].get("terminal_observation") is not None:
+                for key in next_obs:
+                    next_obs[key][i] = infos[i]["terminal_observation"][key]
+        return next_obs
+
+    @staticmethod
+    def _terminated(dones: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+        """Per env, whether the episode really ended (time-outs excluded)."""
+        truncated = np.array([info.get("TimeLimit.truncated", False) for info in infos], dtype=bool)
+        return np.asarray(dones, dtype=bool) & ~truncated
+
+    # --------------------------------------------------------------- save / load
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_train_state", "_step_cache"]
