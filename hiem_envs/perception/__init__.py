@@ -8,11 +8,12 @@
   and ``depth`` observations are the network's predictions (``PredictedPerceptionVector`` for
   Gymnasium vector envs; ``hiem_envs.perception.sb3.VecPredictedPerception`` for SB3 VecEnvs).
 
-The packaged ``perception_32.pt`` (15 epochs, 60 training scenes; ``python -m hiem_envs.perception.train
---epochs 15 --threads 2``) scores on 8 test scenes never seen in training: mIoU 0.954, pixel accuracy
-0.995, depth AbsRel 0.108, RMSE 0.19 m. About 10 % of frames face a wall closer than the floor's first
-visible point: one uniform colour whatever the distance, so depth there is ambiguous (AbsRel 0.43 on
-those frames, 0.070 on the rest).
+The packaged ``perception_32.pt`` (60 training scenes; ``python -m hiem_envs.perception.train --epochs 15
+--threads 2``, then ``--resume --epochs 25``, which restarts the cosine schedule over 25 epochs; the
+checkpoint with the best validation mIoU, epoch 23) scores on 8 test scenes never seen in training:
+mIoU 0.967, pixel accuracy 0.996, depth AbsRel 0.102, RMSE 0.18 m. About 10 % of frames face a wall
+closer than the floor's first visible point: one uniform colour whatever the distance, so depth there
+is ambiguous (AbsRel 0.42 on those frames, 0.065 on the rest).
 """
 
 from hiem_envs.perception.checkpoint import (
