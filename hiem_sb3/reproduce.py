@@ -494,21 +494,24 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path) -> None:
     """
     from hiem_envs.viz import save_png
 
-    width, height, left, right, top, bottom = 900, 520, 70, 200, 40, 60
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    learned = [r for r in results if r["curve"]]
+    label_width = max([cv2.getTextSize(r["label"], font, 0.45, 1)[0][0] for r in learned] + [100])
+    width, height, left, right, top, bottom = 700 + label_width + 70, 520, 70, label_width + 70, 40, 60
     img = np.full((height, width, 3), 255, dtype=np.uint8)
     x0, x1, y0, y1 = left, width - right, height - bottom, top
-    learned = [r for r in results if r["curve"]]
     max_steps = max([c["timesteps"] for r in learned for c in r["curve"]] + [1])
+    # the SPL axis ends at the next 0.1 above the best point (SPL 1 would squash low curves flat)
+    top_spl = min(1.0, max(0.2, math.ceil(10 * max([c["spl"] or 0.0 for r in learned for c in r["curve"]] + [0])) / 10))
 
     def px(steps: float, spl: float) -> tuple[int, int]:
-        return int(x0 + (x1 - x0) * steps / max_steps), int(y0 + (y1 - y0) * spl)
+        return int(x0 + (x1 - x0) * steps / max_steps), int(y0 + (y1 - y0) * spl / top_spl)
 
-    font = cv2.FONT_HERSHEY_SIMPLEX
     cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
     for i in range(6):
-        spl = i / 5
+        spl = top_spl * i / 5
         cv2.line(img, px(0, spl), px(max_steps, spl), (225, 225, 225), 1)
-        cv2.putText(img, f"{spl:.1f}", (x0 - 40, px(0, spl)[1] + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{spl:.2f}", (x0 - 45, px(0, spl)[1] + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         steps = max_steps * i / 5
         cv2.putText(img, f"{steps:,.0f}", (px(steps, 0)[0] - 20, y0 + 20), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "environment steps", ((x0 + x1) // 2 - 70, height - 15), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)

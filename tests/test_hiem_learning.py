@@ -31,11 +31,12 @@ def approach_rate(model: HIEM, use_proxy: bool, n_starts: int = 150, seed: int =
     env = studio()
     rng = np.random.default_rng(seed)
     hits, tried = 0, 0
+    threshold = np.broadcast_to(np.asarray(model.intrinsic_threshold, dtype=np.float32), (model.n_labels,))
     for episode in range(n_starts):
         obs, _ = env.reset(seed=seed + episode)
         shares = label_shares(obs["segmentation"][None], model.n_labels)[0]
         candidates = [
-            k for k, label in enumerate(model.subgoal_label_ids) if 0 < shares[label] < model.intrinsic_threshold
+            k for k, label in enumerate(model.subgoal_label_ids) if 0 < shares[label] < threshold[label]
         ]
         if not candidates:
             continue
@@ -55,7 +56,7 @@ def approach_rate(model: HIEM, use_proxy: bool, n_starts: int = 150, seed: int =
             else:
                 action = int(rng.integers(6))
             obs, _, terminated, truncated, _ = env.step(action)
-            if label_shares(obs["segmentation"][None], model.n_labels)[0, label] >= model.intrinsic_threshold:
+            if label_shares(obs["segmentation"][None], model.n_labels)[0, label] >= threshold[label]:
                 hits += 1
                 break
             if terminated or truncated:
