@@ -108,6 +108,15 @@ def test_u_and_high_level_target(beta: float, expected_u: float) -> None:
     assert r.item() == pytest.approx(0.5 + 0.9 * expected_u)
 
 
+def test_deliberation_cost_charges_chosen_switches_only() -> None:
+    _, u = high_level_target(**_target_inputs(0.25), gamma=0.9, switch_cost=0.4)
+    assert u.item() == pytest.approx(0.75 * 1.0 + 0.25 * 3.0 - 0.25 * 0.4)
+    _, u_forced = high_level_target(**_target_inputs(0.25, forced=1.0), gamma=0.9, switch_cost=0.4)
+    assert u_forced.item() == pytest.approx(3.0)  # the option ended anyway: no switch was chosen
+    _, u_invalid = high_level_target(**_target_inputs(0.25, valid_sg=False), gamma=0.9, switch_cost=0.4)
+    assert u_invalid.item() == pytest.approx(3.0)
+
+
 def test_target_is_reward_when_done() -> None:
     inputs = _target_inputs(0.0)
     inputs["dones"] = th.tensor([1.0])

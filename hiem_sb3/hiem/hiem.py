@@ -79,12 +79,14 @@ def high_level_target(
     rewards: th.Tensor,
     dones: th.Tensor,
     gamma: float,
+    switch_cost: float = 0.0,
 ) -> tuple[th.Tensor, th.Tensor]:
     """R_1^e = r^e + gamma (1 - done) U(g, sg, s'), shared by Q_h^e and Q_l^e (equations 3-4).
 
     U = (1 - beta') Q'_h(s', sg) + beta' Q'_h(s', sg*), sg* = argmax over valid sub-goals of the
     online Q_h(s', .) (double DQN); beta' = term(s', sg), forced to 1 where the option ended
-    anyway or sg is no longer valid in s'.
+    anyway or sg is no longer valid in s'. ``switch_cost`` (a deliberation cost, Harb et al. 2017)
+    is charged where the termination head chose to switch: U -= beta' * switch_cost there.
 
     :param q_next_target: target-network Q_h(s', .), ``(B, G)``
     :param q_next_online: online Q_h(s', .), ``(B, G)``
@@ -95,14 +97,17 @@ def high_level_target(
     :param rewards: extrinsic rewards ``(B,)``
     :param dones: episode terminated ``(B,)``
     :param gamma: discount
+    :param switch_cost: value lost by a switch the termination head decides (0: the paper's)
     :return: the target R ``(B,)`` and U ``(B,)``
     """
     sg = subgoals.long().unsqueeze(1)
     beta = beta_next.gather(1, sg).squeeze(1)
     still_valid = next_valid.gather(1, sg).squeeze(1)
-    beta = th.where(still_valid & (forced_ends < 0.5), beta, th.ones_like(beta))
+    chosen = still_valid & (forced_ends < 0.5)
+    beta = th.where(chosen, beta, th.ones_like(beta))
     best = masked_argmax(q_next_online, next_valid).unsqueeze(1)
     u = (1.0 - beta) * q_next_target.gather(1, sg).squeeze(1) + beta * q_next_target.gather(1, best).squeeze(1)
+    u = u - switch_cost * beta * chosen.to(u.dtype)
     return rewards + gamma * (1.0 - dones) * u, u
 
 
@@ -178,6 +183,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     :param fixed_alpha: constant alpha instead of the schedule (overrides the variant)
     :param max_option_steps: atomic actions after which an option ends (25)
     :param termination_margin: xi of the termination loss (0.005)
+    :param deliberation_cost: value charged in the targets for each switch the termination head
+        decides, and added to its margin (Harb et al. 2017, against one-step options; 0: the paper's)
     :param termination_value: V(s') of the termination advantage: "greedy" (max over valid
         sub-goals, the paper's) or "behaviour" (the epsilon-greedy high level's expectation)
     :param intrinsic_threshold: sub-goal share of the image giving intrinsic reward, one for all
@@ -231,6 +238,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         fixed_alpha: float | None = None,
         max_option_steps: int = 25,
         termination_margin: float = 0.005,
+        deliberation_cost: float = 0.0,
         termination_value: str = "greedy",
         intrinsic_threshold: float | np.ndarray | None = None,
         approach_share: float = 0.05,
@@ -285,6 +293,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.alpha_fraction = alpha_fraction
         self.max_option_steps = max_option_steps
         self.termination_margin = termination_margin
+        self.deliberation_cost = deliberation_cost
         self.approach_share = approach_share
         self.approach_fraction = approach_fraction
         self.max_grad_norm = max_grad_norm
@@ -700,6 +709,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 data.extrinsic_rewards,
                 data.dones,
                 self.gamma,
+                self.deliberation_cost if self.use_termination else 0.0,
             )
         sg = data.subgoals.unsqueeze(1)
         losses = {"high_loss": F.mse_loss(q.gather(1, sg).squeeze(1), target_r)}
@@ -711,7 +721,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 data.subgoals,
                 data.next_valid,
                 weights,
-                self.termination_margin,
+                self.termination_margin + self.deliberation_cost,
                 self.exploration_rate if self.termination_value == "behaviour" else 0.0,
             )
         else:
