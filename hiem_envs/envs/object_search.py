@@ -33,6 +33,21 @@ MIN_RESOLUTION = 8
 DEFAULT_SUCCESS_THRESHOLD = 0.05
 AUTO_THRESHOLD_FRACTION = 0.6
 
+
+def auto_thresholds(
+    best_shares: np.ndarray, cap: float = DEFAULT_SUCCESS_THRESHOLD, fraction: float = AUTO_THRESHOLD_FRACTION
+) -> np.ndarray:
+    """Per-label share thresholds: ``min(cap, fraction x best share)``, ``cap`` for labels never seen.
+
+    :param best_shares: the largest image share each label reaches in the scene, ``(N_LABELS,)``
+    :param cap: the largest threshold
+    :param fraction: share of each label's best share
+    :return: float32 ``(N_LABELS,)``
+    """
+    best = np.asarray(best_shares, dtype=np.float32)
+    return np.where(best > 0, np.minimum(cap, fraction * best), cap).astype(np.float32)
+
+
 ObsType = dict[str, Any]
 
 
@@ -227,9 +242,7 @@ class ObjectSearchEnv(gym.Env[ObsType, np.int64]):
 
     def _thresholds(self, threshold: float | dict[str, float] | None) -> np.ndarray:
         """Success threshold of every label, (N_LABELS,) float32."""
-        best = self.table.areas.max(axis=0)
-        auto = np.minimum(DEFAULT_SUCCESS_THRESHOLD, AUTO_THRESHOLD_FRACTION * best)
-        auto = np.where(best > 0, auto, DEFAULT_SUCCESS_THRESHOLD).astype(np.float32)
+        auto = auto_thresholds(self.label_best_shares)
         if threshold is None:
             return auto
         if isinstance(threshold, dict):

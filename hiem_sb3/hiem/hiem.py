@@ -14,6 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
+from hiem_envs.envs.object_search import auto_thresholds
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
@@ -330,9 +331,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         """
         if self.env is not None:
             try:
-                best = np.asarray(self.env.get_attr("label_best_shares")[0], dtype=np.float32)
-                per_label = np.minimum(self.approach_share, self.approach_fraction * best)
-                return np.where(best > 0, per_label, self.approach_share).astype(np.float32)
+                best = self.env.get_attr("label_best_shares")[0]
+                return auto_thresholds(best, self.approach_share, self.approach_fraction)
             except AttributeError:
                 pass
             try:
