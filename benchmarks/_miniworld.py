@@ -79,7 +79,5 @@ if __name__ == "__main__":
     # The shared GL context outlives the env, so the renderer can be queried now.
     info = gl_info()
     print(f"GL: {info['renderer']} | {info['version']} | {info['vendor']}")
-    print(
-        f"pyglet {pyglet.version}, miniworld {getattr(miniworld, '__version__', '?')}"
-    )
+    print(f"pyglet {pyglet.version}, miniworld {getattr(miniworld, '__version__', '?')}")
     print(f"{ENV_ID}: {n} steps, seed {s}: {sps:.1f} steps/s")

@@ -97,3 +97,32 @@ def test_memory_of_100k_transitions_under_1gb() -> None:
     size = buffer.memory_bytes()
     print(f"HIEMReplayBuffer, 100,000 transitions, 41 labels at 10x10: {size / 1e6:.0f} MB")
     assert size <= 1_000_000_000
+
+
+def test_observed_returns_are_written_when_an_episode_ends() -> None:
+    buffer = HIEMReplayBuffer(
+        100, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS, gamma=0.9
+    )
+    fill(buffer, [2, 6])  # env 0 is rewarded 1 at each episode's last step, env 1 never
+    expected = [0.9, 1.0] + [0.9**k for k in range(5, -1, -1)]
+    np.testing.assert_allclose(buffer.returns[:8, 0], expected, rtol=1e-6)
+    np.testing.assert_array_equal(buffer.returns[:8, 1], 0.0)
+    # an episode still running has no return yet (0: a lower bound for non-negative rewards)
+    for t in range(3):
+        buffer.add(
+            frame(np.array([50 + t, 150 + t])),
+            frame(np.array([51 + t, 151 + t])),
+            np.array([0, 0]),
+            np.array([0.0, 0.0]),
+            np.array([False, False]),
+            [{}, {}],
+            subgoal=np.array([3, 4]),
+            intrinsic_reward=np.zeros(2),
+            forced_end=np.zeros(2, bool),
+            proxy_done=np.zeros(2, bool),
+            valid=np.ones((2, N_SUBGOALS), bool),
+            next_valid=np.ones((2, N_SUBGOALS), bool),
+        )
+    np.testing.assert_array_equal(buffer.returns[8:11], 0.0)
+    batch = buffer.sample(64)
+    assert batch.returns.shape == (64,) and float(batch.returns.max()) <= 1.0

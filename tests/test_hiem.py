@@ -12,6 +12,7 @@ from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import KVWriter, Logger
+from torch.nn import functional as F
 
 from hiem_sb3 import HIEM
 from hiem_sb3.hiem.hiem import VARIANTS, high_level_target, termination_loss
@@ -232,6 +233,22 @@ def test_disabled_parts_are_not_trained() -> None:
     low_before = [p.clone() for p in trained.policy.low.parameters()]
     trained.learn(200)
     assert not all(th.equal(a, b) for a, b in zip(low_before, trained.policy.low.parameters(), strict=True))
+
+
+def test_return_lower_bound_lifts_the_extrinsic_targets() -> None:
+    losses = {}
+    for bound in (False, True):
+        model = small_model(return_lower_bound=bound)
+        model.learn(120)
+        th.manual_seed(0)
+        np.random.seed(0)
+        data = model.replay_buffer.sample(16)
+        data = data._replace(returns=th.full_like(data.returns, 5.0))  # above any bootstrapped target
+        q = model.policy.high(data.seg, data.depth, data.target)[0].gather(1, data.subgoals.unsqueeze(1)).squeeze(1)
+        losses[bound] = (model.compute_losses(data)["high_loss"].item(), F.mse_loss(q, th.full_like(q, 5.0)).item())
+    bounded, against_five = losses[True]
+    assert bounded == pytest.approx(against_five, rel=1e-5)  # every target is the observed return
+    assert losses[False][0] != pytest.approx(losses[False][1], rel=1e-2)  # the paper's targets ignore it
 
 
 def test_bad_arguments() -> None:

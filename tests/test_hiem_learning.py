@@ -35,9 +35,7 @@ def approach_rate(model: HIEM, use_proxy: bool, n_starts: int = 150, seed: int =
     for episode in range(n_starts):
         obs, _ = env.reset(seed=seed + episode)
         shares = label_shares(obs["segmentation"][None], model.n_labels)[0]
-        candidates = [
-            k for k, label in enumerate(model.subgoal_label_ids) if 0 < shares[label] < threshold[label]
-        ]
+        candidates = [k for k, label in enumerate(model.subgoal_label_ids) if 0 < shares[label] < threshold[label]]
         if not candidates:
             continue
         subgoal = max(candidates, key=lambda k: shares[model.subgoal_label_ids[k]])

@@ -7,6 +7,7 @@ So a transition costs one frame (two at an episode's start), not ``2 * history``
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -44,6 +45,7 @@ class HIEMReplayBufferSamples(NamedTuple):
     proxy_dones: th.Tensor  # (B,) float, terminal for the proxy (sub-goal reached or lost)
     valid: th.Tensor  # (B, G) bool, valid sub-goals in s
     next_valid: th.Tensor  # (B, G) bool, valid sub-goals in s'
+    returns: th.Tensor  # (B,) float, discounted extrinsic return observed from s (0 until the episode ends)
 
 
 class HIEMReplayBuffer(ReplayBuffer):
@@ -61,6 +63,7 @@ class HIEMReplayBuffer(ReplayBuffer):
     :param resolution: side of the downsampled maps
     :param history: frames per stacked observation
     :param n_subgoals: number of sub-goals including "random" (default: catalogue's + 1)
+    :param gamma: discount of the observed returns (``returns``), written when an episode ends
     """
 
     def __init__(
@@ -75,6 +78,7 @@ class HIEMReplayBuffer(ReplayBuffer):
         resolution: int = 10,
         history: int = HISTORY_LENGTH,
         n_subgoals: int | None = None,
+        gamma: float = 0.99,
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("HIEMReplayBuffer shares frames already; optimize_memory_usage must be False")
@@ -106,6 +110,11 @@ class HIEMReplayBuffer(ReplayBuffer):
         self.proxy_dones = np.zeros((buffer_size, n), dtype=bool)
         self.valid = np.zeros((buffer_size, n, self.n_subgoals), dtype=bool)
         self.next_valid = np.zeros((buffer_size, n, self.n_subgoals), dtype=bool)
+        # Observed discounted return-to-go of each row, filled in once its episode has ended; 0
+        # before that, which with non-negative rewards is still a lower bound of the value.
+        self.gamma = gamma
+        self.returns = np.zeros((buffer_size, n), dtype=np.float32)
+        self._episode_rows: list[deque[int]] = [deque(maxlen=buffer_size) for _ in range(n)]
         self._frame_pos = np.zeros(n, dtype=np.int64)
         self._history = np.zeros((n, history), dtype=np.int32)
         self._episode_start = np.ones(n, dtype=bool)
@@ -174,13 +183,28 @@ class HIEMReplayBuffer(ReplayBuffer):
         self.proxy_dones[pos] = proxy_done
         self.valid[pos] = valid
         self.next_valid[pos] = next_valid
+        self.returns[pos] = 0.0
+        ended = np.asarray(done, dtype=bool).reshape(self.n_envs)
+        for j in range(self.n_envs):
+            self._episode_rows[j].append(pos)
+            if ended[j]:
+                self._write_returns(j)
 
         self._history = next_history
-        self._episode_start = np.asarray(done, dtype=bool).reshape(self.n_envs).copy()
+        self._episode_start = ended.copy()
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
             self.pos = 0
+
+    def _write_returns(self, env: int) -> None:
+        """Fill in the discounted return-to-go of env ``env``'s finished episode (0 after its end)."""
+        g = 0.0
+        rows = self._episode_rows[env]
+        while rows:
+            pos = rows.pop()
+            g = float(self.rewards[pos, env]) + self.gamma * g
+            self.returns[pos, env] = g
 
     def sample(  # type: ignore[override]
         self, batch_size: int, env: VecNormalize | None = None
@@ -224,6 +248,7 @@ class HIEMReplayBuffer(ReplayBuffer):
             proxy_dones=f32(self.proxy_dones[batch_inds, envs]),
             valid=self.to_torch(self.valid[batch_inds, envs]),
             next_valid=self.to_torch(self.next_valid[batch_inds, envs]),
+            returns=f32(self.returns[batch_inds, envs]),
         )
 
 

@@ -120,12 +120,14 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         if self.replay_buffer_class is None:
             self.replay_buffer_class = HIEMReplayBuffer
         if self.replay_buffer is None:
-            buffer_kwargs = {
+            buffer_kwargs: dict[str, Any] = {
                 "resolution": self.resolution,
                 "history": self.history,
                 "n_subgoals": n_subgoals,
-                **self.replay_buffer_kwargs,
             }
+            if issubclass(self.replay_buffer_class, HIEMReplayBuffer):
+                buffer_kwargs["gamma"] = self.gamma  # of the observed returns
+            buffer_kwargs.update(self.replay_buffer_kwargs)
             self.replay_buffer = self.replay_buffer_class(  # type: ignore[assignment]
                 self.buffer_size,
                 self.observation_space,

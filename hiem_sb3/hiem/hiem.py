@@ -186,6 +186,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     :param termination_margin: xi of the termination loss (0.005)
     :param deliberation_cost: value charged in the targets for each switch the termination head
         decides, and added to its margin (Harb et al. 2017, against one-step options; 0: the paper's)
+    :param return_lower_bound: bound the extrinsic targets of Q_h^e and Q_l^e from below by the
+        discounted return observed after each transition (lower-bound Q-learning; sound for the
+        env's non-negative rewards): a success's value reaches the whole episode at once instead
+        of one step per target-network copy (False: the paper's targets)
     :param termination_value: V(s') of the termination advantage: "greedy" (max over valid
         sub-goals, the paper's) or "behaviour" (the epsilon-greedy high level's expectation)
     :param intrinsic_threshold: sub-goal share of the image giving intrinsic reward, one for all
@@ -240,6 +244,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         max_option_steps: int = 25,
         termination_margin: float = 0.005,
         deliberation_cost: float = 0.0,
+        return_lower_bound: bool = False,
         termination_value: str = "greedy",
         intrinsic_threshold: float | np.ndarray | None = None,
         approach_share: float = 0.05,
@@ -295,6 +300,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.max_option_steps = max_option_steps
         self.termination_margin = termination_margin
         self.deliberation_cost = deliberation_cost
+        self.return_lower_bound = return_lower_bound
         self.approach_share = approach_share
         self.approach_fraction = approach_fraction
         self.max_grad_norm = max_grad_norm
@@ -711,6 +717,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 self.gamma,
                 self.deliberation_cost if self.use_termination else 0.0,
             )
+            if self.return_lower_bound:
+                target_r = th.maximum(target_r, data.returns)
         sg = data.subgoals.unsqueeze(1)
         losses = {"high_loss": F.mse_loss(q.gather(1, sg).squeeze(1), target_r)}
         if self.use_termination:
