@@ -19,7 +19,8 @@ saved result is used), so re-running the same command after an interruption cont
 remaining methods (a method interrupted mid-training starts again from scratch). Delete a
 method's folder to redo it, or pass ``--overwrite`` to redo all. The fixed episodes are read
 back from ``episodes.json`` so that every method is judged on the same ones, and a folder
-written with other settings (``settings.json``) is refused rather than mixed. The table and
+written with other settings (``settings.json``) is refused rather than mixed; rows added since
+(or a row whose spec changed but has no saved result) just join it. The table and
 ``results.json`` cover every method with a saved result in ``--out``, so runs of different
 ``--methods`` add up to one table. ``--jobs 2`` trains two methods at once, one process each
 (on 2 cores this about halves the wall time).
@@ -306,6 +307,24 @@ def _clean(value: Any) -> Any:
     return json.loads(
         json.dumps(value, default=lambda o: o.item() if hasattr(o, "item") else str(o)), parse_constant=lambda _: None
     )
+
+
+def settings_conflicts(previous: dict[str, Any], current: dict[str, Any], out: Path) -> list[str]:
+    """The settings that differ from a folder's saved run in a way that would mix results.
+
+    Every shared setting counts; of the rows, only those with a saved result whose spec changed
+    (a row added to or dropped from :data:`FULL` can join the folder's table).
+
+    :param previous: the folder's ``settings.json``
+    :param current: this run's settings, JSON-safe
+    :param out: the folder
+    """
+    changed = sorted(k for k in set(previous) | set(current) if k != "methods" and previous.get(k) != current.get(k))
+    before, now = previous.get("methods", {}), current.get("methods", {})
+    for key in sorted(set(before) & set(now)):
+        if before[key] != now[key] and (out / "methods" / key / "result.json").exists():
+            changed.append(f"methods.{key}")
+    return changed
 
 
 def figure_episode(settings: Settings, episodes: Sequence[Episode]) -> int:
@@ -611,15 +630,18 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     settings_path, episodes_path = out / "settings.json", out / "episodes.json"
     current = _clean(asdict(settings))
+    saved = current
     if settings_path.exists() and not args.overwrite:
         previous = json.loads(settings_path.read_text())
-        changed = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
+        # rows of the folder that this run does not know keep their recorded spec
+        saved = {**current, "methods": {**previous.get("methods", {}), **current["methods"]}}
+        changed = settings_conflicts(previous, current, out)
         if changed:
             raise SystemExit(
                 f"{out} holds a run with other settings ({', '.join(changed)} differ): resuming would mix "
                 "them; use another --out, or --overwrite to redo every method"
             )
-    settings_path.write_text(json.dumps(current, indent=1) + "\n")
+    settings_path.write_text(json.dumps(saved, indent=1) + "\n")
     if episodes_path.exists() and not args.overwrite:
         episodes = load_episodes(episodes_path)
     else:

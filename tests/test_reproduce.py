@@ -102,3 +102,16 @@ def test_other_settings_are_refused(quick_run: tuple[Path, dict]) -> None:
     out, _ = quick_run
     with pytest.raises(SystemExit, match="other settings"):
         reproduce.run(["--quick", "--out", str(out), "--seed", "7", "--methods", "random"])
+
+
+def test_settings_conflicts_only_count_saved_rows(tmp_path: Path) -> None:
+    base = {"seed": 0, "methods": {"dqn": {"timesteps": 10}, "hiem": {"timesteps": 10}}}
+    assert reproduce.settings_conflicts(base, base, tmp_path) == []
+    assert reproduce.settings_conflicts(base, {**base, "seed": 1}, tmp_path) == ["seed"]
+    added = {**base, "methods": {**base["methods"], "hiem-dc": {"timesteps": 10}}}
+    assert reproduce.settings_conflicts(base, added, tmp_path) == []  # a new row joins the table
+    changed = {**base, "methods": {**base["methods"], "hiem": {"timesteps": 20}}}
+    assert reproduce.settings_conflicts(base, changed, tmp_path) == []  # not trained yet: nothing to mix
+    (tmp_path / "methods" / "hiem").mkdir(parents=True)
+    (tmp_path / "methods" / "hiem" / "result.json").write_text("{}")
+    assert reproduce.settings_conflicts(base, changed, tmp_path) == ["methods.hiem"]
