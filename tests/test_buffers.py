@@ -28,6 +28,31 @@ def frame(codes: np.ndarray) -> HIEMFrame:
     return HIEMFrame(np.zeros((n, RES, RES, N_LABELS), np.uint8), depth, np.full(n, 5))
 
 
+def add_step(
+    buffer: HIEMReplayBuffer,
+    codes: list[int],
+    next_codes: list[int],
+    actions: list[int],
+    rewards: list[float],
+    done: bool,
+) -> None:
+    """One step of both envs (sub-goals 3 and 4), with frames encoding ``codes`` and ``next_codes``."""
+    buffer.add(
+        frame(np.array(codes)),
+        frame(np.array(next_codes)),
+        np.array(actions),
+        np.array(rewards),
+        np.array([done, done]),
+        [{}, {}],
+        subgoal=np.array([3, 4]),
+        intrinsic_reward=np.zeros(2),
+        forced_end=np.zeros(2, bool),
+        proxy_done=np.zeros(2, bool),
+        valid=np.ones((2, N_SUBGOALS), bool),
+        next_valid=np.ones((2, N_SUBGOALS), bool),
+    )
+
+
 def fill(buffer: HIEMReplayBuffer, episode_lengths: list[int]) -> list[tuple[list[int], list[int]]]:
     """Add episodes to env 0 (env 1 mirrors with code + 100); return expected histories."""
     expected = []
@@ -38,20 +63,8 @@ def fill(buffer: HIEMReplayBuffer, episode_lengths: list[int]) -> list[tuple[lis
         for t in range(length):
             code += 1
             done = t == length - 1
-            buffer.add(
-                frame(np.array([first if t == 0 else code - 1, 100 + (first if t == 0 else code - 1)])),
-                frame(np.array([code, 100 + code])),
-                np.array([t % 6, 0]),
-                np.array([float(done), 0.0]),
-                np.array([done, done]),
-                [{}, {}],
-                subgoal=np.array([3, 4]),
-                intrinsic_reward=np.zeros(2),
-                forced_end=np.zeros(2, bool),
-                proxy_done=np.zeros(2, bool),
-                valid=np.ones((2, N_SUBGOALS), bool),
-                next_valid=np.ones((2, N_SUBGOALS), bool),
-            )
+            previous = first if t == 0 else code - 1
+            add_step(buffer, [previous, 100 + previous], [code, 100 + code], [t % 6, 0], [float(done), 0.0], done)
             next_history = [*history[1:], code]
             expected.append((history, next_history))
             history = next_history
@@ -109,20 +122,7 @@ def test_observed_returns_are_written_when_an_episode_ends() -> None:
     np.testing.assert_array_equal(buffer.returns[:8, 1], 0.0)
     # an episode still running has no return yet (0: a lower bound for non-negative rewards)
     for t in range(3):
-        buffer.add(
-            frame(np.array([50 + t, 150 + t])),
-            frame(np.array([51 + t, 151 + t])),
-            np.array([0, 0]),
-            np.array([0.0, 0.0]),
-            np.array([False, False]),
-            [{}, {}],
-            subgoal=np.array([3, 4]),
-            intrinsic_reward=np.zeros(2),
-            forced_end=np.zeros(2, bool),
-            proxy_done=np.zeros(2, bool),
-            valid=np.ones((2, N_SUBGOALS), bool),
-            next_valid=np.ones((2, N_SUBGOALS), bool),
-        )
+        add_step(buffer, [50 + t, 150 + t], [51 + t, 151 + t], [0, 0], [0.0, 0.0], False)
     np.testing.assert_array_equal(buffer.returns[8:11], 0.0)
     batch = buffer.sample(64)
     assert batch.returns.shape == (64,) and float(batch.returns.max()) <= 1.0
