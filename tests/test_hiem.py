@@ -240,8 +240,6 @@ def test_return_lower_bound_lifts_the_extrinsic_targets() -> None:
     for bound in (False, True):
         model = small_model(return_lower_bound=bound)
         model.learn(120)
-        th.manual_seed(0)
-        np.random.seed(0)
         data = model.replay_buffer.sample(16)
         data = data._replace(returns=th.full_like(data.returns, 5.0))  # above any bootstrapped target
         q = model.policy.high(data.seg, data.depth, data.target)[0].gather(1, data.subgoals.unsqueeze(1)).squeeze(1)
