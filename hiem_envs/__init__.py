@@ -22,7 +22,12 @@ from hiem_envs.scenes import (
     label_id,
 )
 
-register(id="ObjectSearch-v0", entry_point="hiem_envs.envs.object_search:ObjectSearchEnv", max_episode_steps=500)
+register(
+    id="ObjectSearch-v0",
+    entry_point="hiem_envs.envs.object_search:ObjectSearchEnv",
+    vector_entry_point="hiem_envs.envs.vector:ObjectSearchVectorEnv",
+    max_episode_steps=500,
+)
 
 __all__ = [
     "ACTIONS",
