@@ -24,7 +24,9 @@ import numpy as np
 from hiem_envs.scenes.catalogue import N_LABELS
 
 CACHE_MODES = ("memory", "disk", "none")
-_FORMAT = 1
+# Part of every key: bump it whenever the same spec and camera draw different pictures, so that
+# stale disk caches are rebuilt (2: bodies chunked at pybullet's real limit, every part drawn).
+_FORMAT = 2
 
 
 def default_cache_dir() -> Path:

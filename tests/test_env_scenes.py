@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import gc
 import json
 import os
@@ -366,3 +367,69 @@ def test_culling_never_changes_a_picture(studio_env):
             assert np.array_equal(depth, base.table.depth[i])
     finally:
         plain.close()
+
+
+def _spec_parts(spec: SceneSpec) -> int:
+    return sum(len(o.parts) for o in spec.objects)
+
+
+@functools.cache
+def _scene(scene: str | int) -> SceneSpec:
+    from hiem_envs.scenes.presets import resolve_scene
+
+    return resolve_scene(scene)
+
+
+# house 7 lost the wall at y = 6.6 m when bodies held more parts than pybullet keeps per array
+@pytest.mark.parametrize("scene", ["studio", "apartment", "house", 0, 7, 21])
+def test_every_part_of_a_scene_is_drawn(scene):
+    from hiem_envs.sim.bullet import BulletScene, Camera
+
+    spec = _scene(scene)
+    sim = BulletScene(spec, Camera(resolution=16))
+    try:
+        assert sim.n_visual_shapes == _spec_parts(spec)
+    finally:
+        sim.close()
+
+
+def test_groups_larger_than_pybullets_array_limit_are_split():
+    from hiem_envs.scenes.models import Part
+    from hiem_envs.scenes.spec import SceneObject
+    from hiem_envs.sim.bullet import BulletScene, Camera, max_shapes_per_array
+
+    limit = max_shapes_per_array()
+    n = 3 * limit + 1
+    pillars = tuple(Part("box", (0.02, 0.02, 0.5), (0.1 + 0.05 * i, 1.0, 0.5), (0.5, 0.5, 0.5)) for i in range(n))
+    spec = SceneSpec("pillars", (8.0, 2.0), (), (SceneObject("wall", pillars),), ())
+    sim = BulletScene(spec, Camera(resolution=16))
+    try:
+        assert sim.n_visual_shapes == n
+        assert len(sim._bodies) == 4  # ceil(n / limit)
+    finally:
+        sim.close()
+
+
+def test_a_truncated_body_is_an_error_not_a_hole(monkeypatch):
+    from hiem_envs.sim import bullet
+
+    # pretend pybullet kept more per array than it does: the build must refuse, not drop parts
+    monkeypatch.setattr(bullet, "max_shapes_per_array", lambda: 10_000)
+    with pytest.raises(RuntimeError, match="visual shapes of one body"):
+        bullet.BulletScene(_scene("house"), bullet.Camera(resolution=16))
+
+
+def test_walls_hide_what_is_behind_them():
+    """House 7, pose (40, 21, 1): a wall 2.3 m ahead, the bed behind it."""
+    from hiem_envs.sim.bullet import BulletScene, Camera
+
+    sim = BulletScene(_scene(7), Camera(resolution=32))
+    try:
+        for cull in (True, False):
+            sim.cull = cull
+            _, seg, depth = sim.render((40 + 0.5) * 0.2, (21 + 0.5) * 0.2, np.pi / 2)
+            assert (seg == LABEL_IDS["bed"]).sum() == 0
+            assert seg[16, 16] == LABEL_IDS["wall"]
+            assert depth[16, 16] == pytest.approx(2.3, abs=0.1)
+    finally:
+        sim.close()

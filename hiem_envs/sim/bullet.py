@@ -2,11 +2,13 @@
 
 Parts are merged into one pybullet body per (label, colour), so a whole apartment is a few
 dozen bodies: TinyRenderer's cost grows with the number of bodies, and segmentation only
-needs body ids to recover labels.
+needs body ids to recover labels. A body holds at most as many parts as pybullet keeps per
+``createVisualShapeArray`` (:func:`max_shapes_per_array`); larger groups are split.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 import weakref
@@ -22,7 +24,7 @@ from hiem_envs.scenes.spec import SceneSpec
 
 RENDERERS = ("tiny", "egl")
 _SHAPES = {"box": p.GEOM_BOX, "cylinder": p.GEOM_CYLINDER, "sphere": p.GEOM_SPHERE}
-_MAX_PARTS_PER_BODY = 64
+_PROBE_SHAPES = 64
 _EYE_NUDGE = 0.00731
 _CULL_MARGIN = math.radians(3.0)
 
@@ -43,6 +45,33 @@ class Camera:
     height: float = 0.6
     max_depth: float = 10.0
     near: float = 0.05
+
+
+@functools.cache
+def max_shapes_per_array() -> int:
+    """The most visual shapes one ``createVisualShapeArray`` call keeps, measured once per process.
+
+    pybullet copies the array into a fixed-size command (``MAX_COMPOUND_COLLISION_SHAPES``, 16 in
+    pybullet 3.2.x) and drops the rest without a word, so a body merged from more parts would lose
+    walls and furniture. This builds one array of ``_PROBE_SHAPES`` boxes in a scratch client and
+    counts what came back, so a pybullet with another limit is chunked at its own.
+    """
+    client = p.connect(p.DIRECT)
+    try:
+        n = _PROBE_SHAPES
+        shape = p.createVisualShapeArray(
+            shapeTypes=[p.GEOM_BOX] * n,
+            halfExtents=[[0.05, 0.05, 0.05]] * n,
+            visualFramePositions=[[0.2 * i, 0.0, 0.0] for i in range(n)],
+            physicsClientId=client,
+        )
+        body = p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape, physicsClientId=client)
+        kept = len(p.getVisualShapeData(body, physicsClientId=client))
+    finally:
+        p.disconnect(physicsClientId=client)
+    if kept < 1:
+        raise RuntimeError("pybullet kept no visual shape of a createVisualShapeArray call")
+    return kept
 
 
 def _disconnect(client: int) -> None:
@@ -98,9 +127,10 @@ class BulletScene:
                 groups[(obj.label, part.color)].append(part)
         labels: dict[int, int] = {}
         boxes, colors = [], []
+        per_body = max_shapes_per_array()
         for (label, color), parts in groups.items():
-            for start in range(0, len(parts), _MAX_PARTS_PER_BODY):
-                chunk = parts[start : start + _MAX_PARTS_PER_BODY]
+            for start in range(0, len(parts), per_body):
+                chunk = parts[start : start + per_body]
                 body = self._body(chunk, color)
                 labels[body] = LABEL_IDS[label]
                 ext = np.array([(q.pos[0], q.pos[1], *q.half_extents()[:2]) for q in chunk])
@@ -134,6 +164,9 @@ class BulletScene:
             kw["visualFramePositions"].append(list(part.pos))
         shape = p.createVisualShapeArray(physicsClientId=self.client, **kw)
         body = p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape, physicsClientId=self.client)
+        kept = len(p.getVisualShapeData(body, physicsClientId=self.client))
+        if kept != len(parts):  # pybullet truncates silently; a missing wall must not pass unseen
+            raise RuntimeError(f"pybullet kept {kept} of the {len(parts)} visual shapes of one body")
         p.changeVisualShape(body, -1, rgbaColor=[*color, 1.0], physicsClientId=self.client)
         return body
 
@@ -203,6 +236,11 @@ class BulletScene:
             alpha = 1.0 if mask[i] else 0.0
             p.changeVisualShape(self._bodies[i], -1, rgbaColor=[*self._colors[i], alpha], physicsClientId=self.client)
         self._shown = mask
+
+    @property
+    def n_visual_shapes(self) -> int:
+        """Visual shapes the client holds over all bodies: one per drawn part of the spec."""
+        return sum(len(p.getVisualShapeData(b, physicsClientId=self.client)) for b in self._bodies)
 
     def close(self) -> None:
         """Release the pybullet client; safe to call twice."""
