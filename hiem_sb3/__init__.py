@@ -4,6 +4,7 @@ from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
+from hiem_sb3.common.vec_env import ObjectSearchVecEnv, make_vec_env
 from hiem_sb3.hiem import HIEM, HIEMPolicy
 from hiem_sb3.option_critic import OptionCritic, OptionCriticPolicy
 
@@ -15,6 +16,7 @@ __all__ = [
     "HIEMPolicy",
     "HIEMTrunkExtractor",
     "ObjectSearchEvalCallback",
+    "ObjectSearchVecEnv",
     "OptionCritic",
     "OptionCriticPolicy",
     "OraclePolicy",
@@ -22,6 +24,7 @@ __all__ = [
     "__version__",
     "evaluate",
     "load_episodes",
+    "make_vec_env",
     "make_episodes",
     "save_episodes",
     "wrap_history",

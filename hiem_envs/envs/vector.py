@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import inspect
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -495,24 +496,59 @@ class ObjectSearchVectorEnv(VectorEnv):
         """Every sub-env's current target label id."""
         return self._target_ids[self._slot].copy()
 
+    @contextmanager
+    def sub_env(self, index: int) -> Iterator[ObjectSearchEnv]:
+        """The shared :class:`ObjectSearchEnv` as sub-env ``index`` sees it, inside the block.
+
+        Its episode state (pose, target, distances) is that sub-env's, so ``pose``, ``target``,
+        ``optimal_actions()``, ``top_down_map()`` and ``render()`` answer for it; it is put back
+        afterwards. Read-only: stepping it does not step the sub-env.
+
+        :param index: sub-env index, ``0 <= index < num_envs``
+        """
+        if not 0 <= index < self.num_envs:
+            raise IndexError(f"sub-env index {index} out of range 0..{self.num_envs - 1}")
+        env = self.env
+        saved = (env._pose, env._target, env._dist, env._start_dist, env._obs)
+        lab = int(self._target_ids[self._slot[index]])
+        env._pose, env._target, env._dist = int(self._pose[index]), lab, env._dist_lists[lab]
+        env._start_dist, env._obs = int(self._start_dist[index]), None
+        try:
+            yield env
+        finally:
+            env._pose, env._target, env._dist, env._start_dist, env._obs = saved
+
     def get_attr(self, name: str) -> tuple[Any, ...]:
         """An attribute of every sub-env, as ``SyncVectorEnv.get_attr`` gives it.
 
-        ``pose``, ``target``, ``np_random`` and ``np_random_seed`` are per sub-env; every other
-        attribute is the shared :class:`ObjectSearchEnv`'s.
+        ``np_random`` and ``np_random_seed`` are the sub-envs' own; every other attribute is read
+        off the shared :class:`ObjectSearchEnv` as each sub-env sees it (:meth:`sub_env`).
 
         :param name: attribute name
         """
-        if name == "pose":
-            return tuple(self.poses)
-        if name == "target":
-            return tuple(int(t) for t in self.targets_now)
         if name == "np_random":
             return self.np_random
         if name == "np_random_seed":
             return self.np_random_seed
-        value = getattr(self.env, name)
-        return tuple(value for _ in range(self.num_envs))
+        out = []
+        for i in range(self.num_envs):
+            with self.sub_env(i) as env:
+                out.append(getattr(env, name))
+        return tuple(out)
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Call a method of every sub-env (on the shared env as it sees it, see :meth:`sub_env`).
+
+        :param name: method name
+        :param args: positional arguments
+        :param kwargs: keyword arguments
+        """
+        out = []
+        for i in range(self.num_envs):
+            with self.sub_env(i) as env:
+                attr = getattr(env, name)
+                out.append(attr(*args, **kwargs) if callable(attr) else attr)
+        return tuple(out)
 
     def __repr__(self) -> str:
         return f"ObjectSearchVectorEnv({self.env.spec_scene.name}, num_envs={self.num_envs})"
