@@ -15,13 +15,15 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from hiem_envs.envs.object_search import DEFAULT_RESOLUTION, ObjectSearchEnv
 from hiem_envs.grid import ACTIONS, N_ACTIONS
-from hiem_envs.scenes.catalogue import LABELS
+from hiem_envs.pooling import pooled_bytes, pooled_spaces, pooled_table
+from hiem_envs.scenes.catalogue import LABELS, N_LABELS
 
 #: Bytes each sub-env needs per pixel of its images at one time: the batch returned (rgb 3 +
 #: segmentation 1 + depth 4), and a final observation of the same size (same-step autoreset).
@@ -82,10 +84,21 @@ class ObjectSearchVectorEnv(VectorEnv):
     seeds, one per sub-env). ``options`` take ``target`` and ``start_pose`` for all sub-envs, or
     per sub-env as a list of ``num_envs`` entries (``None`` = draw it), and ``reset_mask``.
 
+    ## Pooled features (the fast path)
+    ``pooled_resolution=r`` adds three observation keys, computed once per pose when the env is
+    built (:mod:`hiem_envs.pooling`): ``pooled_segmentation`` (uint8 ``(r * r * N_LABELS,)``,
+    per-label area share of each of ``r x r`` cells, channels last), ``pooled_depth`` (uint8
+    ``(r * r,)``) and ``label_shares`` (float32 ``(N_LABELS,)``). They are functions of the
+    ``segmentation`` and ``depth`` images only, exactly what HIEM computes from them
+    (:func:`hiem_sb3.common.frames.make_frame` reads them when present); the four keys of the
+    single env are unchanged.
+
     ## Arguments
     :param num_envs: number of sub-envs, >= 1
     :param max_episode_steps: truncate an episode after this many steps (None: never)
     :param autoreset_mode: ``"NextStep"``, ``"SameStep"`` or ``"Disabled"`` (or an ``AutoresetMode``)
+    :param pooled_resolution: add the pooled-feature keys at this many cells per side (HIEM's
+        ``resolution``, 10); None (default): off
     :param env_kwargs: the arguments of :class:`ObjectSearchEnv` (scene, resolution, cache, ...)
     """
 
@@ -94,6 +107,7 @@ class ObjectSearchVectorEnv(VectorEnv):
         num_envs: int = 1,
         max_episode_steps: int | None = 500,
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+        pooled_resolution: int | None = None,
         **env_kwargs: Any,
     ) -> None:
         # every argument is checked before the scene is built
@@ -101,16 +115,25 @@ class ObjectSearchVectorEnv(VectorEnv):
         self.max_episode_steps = self._check_max_steps(max_episode_steps)
         self.autoreset_mode = self._check_autoreset_mode(autoreset_mode)
         bound = self._check_env_kwargs(env_kwargs)
-        self._check_memory(self.num_envs, bound.arguments.get("resolution"))
+        resolution = bound.arguments.get("resolution")
+        self.pooled_resolution = self._check_pooled(pooled_resolution, resolution, bound.arguments.get("cache"))
+        self._check_memory(self.num_envs, resolution, self.pooled_resolution)
 
         self.env = ObjectSearchEnv(**env_kwargs)
         env = self.env
         n = self.num_envs
         self.metadata = {**ObjectSearchEnv.metadata, "autoreset_mode": self.autoreset_mode}
         self.render_mode = env.render_mode
+        self._pooled: dict[str, np.ndarray] = {}
         self.single_observation_space = env.observation_space
+        if self.pooled_resolution is not None:
+            t = env.table
+            assert t.segmentation is not None and t.depth is not None
+            r = self.pooled_resolution
+            self._pooled = pooled_table(t.segmentation, t.depth, N_LABELS, r, env.camera.max_depth, t.areas)
+            self.single_observation_space = spaces.Dict({**env.observation_space.spaces, **pooled_spaces(N_LABELS, r)})
         self.single_action_space = env.action_space
-        self.observation_space = batch_space(env.observation_space, n)
+        self.observation_space = batch_space(self.single_observation_space, n)
         self.action_space = batch_space(env.action_space, n)
 
         # shared look-up tables
@@ -178,24 +201,40 @@ class ObjectSearchVectorEnv(VectorEnv):
         return bound
 
     @staticmethod
-    def memory_needed(num_envs: int, resolution: int = DEFAULT_RESOLUTION) -> int:
+    def _check_pooled(pooled: Any, resolution: Any, cache: Any) -> int | None:
+        if pooled is None:
+            return None
+        if isinstance(pooled, bool) or not isinstance(pooled, int | np.integer) or pooled < 1:
+            raise ValueError(f"pooled_resolution must be None or an int >= 1, got {pooled!r}")
+        if isinstance(resolution, int | np.integer) and pooled > resolution:
+            raise ValueError(f"pooled_resolution {pooled} is larger than the image resolution {resolution}")
+        if cache in ("none", False):
+            raise ValueError("pooled_resolution needs the observation table: cache='memory' or 'disk', not 'none'")
+        return int(pooled)
+
+    @staticmethod
+    def memory_needed(num_envs: int, resolution: int = DEFAULT_RESOLUTION, pooled_resolution: int | None = None) -> int:
         """Bytes the per-sub-env part of a vector env needs (its observation batches and state).
 
         The shared part (one scene, one observation table) is the size of one env's.
 
         :param num_envs: number of sub-envs
         :param resolution: image side in pixels
+        :param pooled_resolution: side of the pooled-feature maps (None: off)
         """
-        return num_envs * (_BYTES_PER_PIXEL * resolution * resolution + _STATE_BYTES)
+        per = _BYTES_PER_PIXEL * resolution * resolution + _STATE_BYTES
+        if pooled_resolution is not None:
+            per += 2 * pooled_bytes(N_LABELS, pooled_resolution)
+        return num_envs * per
 
     @classmethod
-    def _check_memory(cls, num_envs: int, resolution: Any) -> None:
+    def _check_memory(cls, num_envs: int, resolution: Any, pooled: int | None) -> None:
         if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or resolution < 1:
             resolution = DEFAULT_RESOLUTION  # the env reports a bad resolution itself
-        need = cls.memory_needed(num_envs, int(resolution))
+        need = cls.memory_needed(num_envs, int(resolution), pooled)
         avail = available_memory()
         if avail is not None and need > avail:
-            per = cls.memory_needed(1, int(resolution))
+            per = cls.memory_needed(1, int(resolution), pooled)
             raise ValueError(
                 f"num_envs={num_envs} is too large for memory: at resolution {resolution} it needs about "
                 f"{need / 2**30:.1f} GiB ({per / 2**10:.1f} KiB per sub-env) and {avail / 2**30:.1f} GiB "
@@ -212,7 +251,10 @@ class ObjectSearchVectorEnv(VectorEnv):
             rgb = np.stack([v[0] for v in views])
             seg = np.stack([v[1] for v in views])
             depth = np.stack([v[2] for v in views])
-        return {"rgb": rgb, "segmentation": seg, "depth": depth, "target": self._target_ids[slots]}
+        obs = {"rgb": rgb, "segmentation": seg, "depth": depth, "target": self._target_ids[slots]}
+        for key, table in self._pooled.items():
+            obs[key] = table[poses]
+        return obs
 
     def _infos(self) -> dict[str, Any]:
         d = self._dist[self._slot, self._pose]
@@ -447,12 +489,8 @@ class ObjectSearchVectorEnv(VectorEnv):
         last = self._observations(self._pose[index], self._slot[index])
         final_obs = np.full(self.num_envs, None, dtype=object)
         for k, i in enumerate(index.tolist()):
-            final_obs[i] = {
-                "rgb": last["rgb"][k],
-                "segmentation": last["segmentation"][k],
-                "depth": last["depth"][k],
-                "target": int(last["target"][k]),
-            }
+            final_obs[i] = {key: value[k] for key, value in last.items()}
+            final_obs[i]["target"] = int(last["target"][k])
         return {
             "final_obs": final_obs,
             "_final_obs": ended.copy(),

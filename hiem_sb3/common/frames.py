@@ -18,6 +18,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from hiem_envs.pooling import POOLED_KEYS
 from hiem_sb3.common.buffers import HIEMFrame
 from hiem_sb3.common.subgoals import (
     downsample_depth,
@@ -49,6 +50,9 @@ def make_frame(
 ) -> tuple[HIEMFrame, np.ndarray]:
     """Downsampled uint8 frame of a batched raw observation, and the full-resolution label shares.
 
+    Where the observation carries the env's per-pose pooled keys at this ``resolution``
+    (:mod:`hiem_envs.pooling`) they are used as they are: the same numbers, computed once per pose.
+
     :param obs: batched ``ObjectSearch-v0`` observation (``segmentation`` ``(B, H, W)``,
         ``depth`` ``(B, H, W)``, ``target`` ``(B,)``)
     :param n_labels: number of segmentation labels
@@ -58,11 +62,32 @@ def make_frame(
         and the label shares ``(B, L)`` of the full-resolution image (``shares > 0`` = visible)
     """
     seg = np.asarray(obs["segmentation"])
+    pooled = _pooled_frame(obs, n_labels, resolution)
+    if pooled is not None:
+        return pooled
     shares = label_shares(seg, n_labels)
     frame = HIEMFrame(
         seg=quantize_shares(downsample_segmentation(seg, n_labels, resolution, channels_last=True)),
         depth=quantize_depth(downsample_depth(obs["depth"], resolution), max_depth),
         target=np.asarray(obs["target"], dtype=np.int64).reshape(seg.shape[0]),
+    )
+    return frame, shares
+
+
+def _pooled_frame(obs: dict[str, np.ndarray], n_labels: int, resolution: int) -> tuple[HIEMFrame, np.ndarray] | None:
+    """The frame from the env's per-pose pooled keys (``ObjectSearchVectorEnv(pooled_resolution=...)``),
+    None when they are absent or pooled at another resolution. They are the same numbers
+    :func:`make_frame` computes from ``segmentation`` and ``depth``, looked up instead of recomputed."""
+    if not all(k in obs for k in POOLED_KEYS):
+        return None
+    seg, depth, shares = (np.asarray(obs[k]) for k in POOLED_KEYS)
+    batch, cells = seg.shape[0], resolution * resolution
+    if seg.shape != (batch, cells * n_labels) or depth.shape != (batch, cells) or shares.shape != (batch, n_labels):
+        return None
+    frame = HIEMFrame(
+        seg=seg.reshape(batch, resolution, resolution, n_labels),
+        depth=depth.reshape(batch, resolution, resolution),
+        target=np.asarray(obs["target"], dtype=np.int64).reshape(batch),
     )
     return frame, shares
 

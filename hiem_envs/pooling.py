@@ -1,0 +1,128 @@
+"""Per-pose pooled features: what HIEM-style agents compute from every frame, computed once per pose.
+
+HIEM (and the baselines' trunk) turn each observation into per-label area shares of the
+segmentation and the mean depth, both pooled to ``r x r`` cells and quantised to uint8, plus
+each label's share of the whole image. These are functions of the ``segmentation`` and
+``depth`` images alone, and the image of a pose never changes, so the env can pool every pose
+of its observation table once and hand the results out as extra observation keys
+(``ObjectSearchVectorEnv(pooled_resolution=r)``). Nothing here reads a pose, a cell or a
+distance: the keys carry no privileged quantity.
+
+The arithmetic is the one of :mod:`hiem_sb3.common.subgoals` (``downsample_segmentation``,
+``downsample_depth``, ``quantize_shares``, ``quantize_depth``), bit for bit (a test pins it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+from hiem_envs.cache import label_areas
+
+#: extra observation keys: flat so that SB3 does not take them for images
+POOLED_KEYS = ("pooled_segmentation", "pooled_depth", "label_shares")
+_CHUNK = 256  # poses pooled at a time (bounds the bincount arrays)
+
+
+def _bins(size: int, out: int) -> np.ndarray:
+    return (np.arange(size, dtype=np.int64) * out) // size
+
+
+def pool_segmentation(segmentation: np.ndarray, n_labels: int, resolution: int) -> np.ndarray:
+    """Per-label area share of each of ``resolution x resolution`` cells, quantised (rounded up) to uint8.
+
+    :param segmentation: ``(B, H, W)`` label ids
+    :param n_labels: number of labels
+    :param resolution: cells per side
+    :return: uint8 ``(B, resolution, resolution, n_labels)`` (channels last)
+    """
+    seg = np.asarray(segmentation)
+    batch, height, width = seg.shape
+    rows, cols = _bins(height, resolution), _bins(width, resolution)
+    cell = (rows[:, None] * resolution + cols[None, :])[None]
+    n_cells = resolution * resolution
+    flat = (np.arange(batch, dtype=np.int64)[:, None, None] * n_cells + cell) * n_labels + seg.astype(np.int64)
+    counts = np.bincount(flat.ravel(), minlength=batch * n_cells * n_labels).astype(np.float32)
+    area = np.bincount(cell.ravel(), minlength=n_cells).astype(np.float32)
+    shares = counts.reshape(batch, n_cells, n_labels) / area[:, None]
+    quantised = np.ceil(np.clip(shares, 0.0, 1.0) * 255.0 - 1e-4).astype(np.uint8)
+    return quantised.reshape(batch, resolution, resolution, n_labels)
+
+
+def pool_depth(depth: np.ndarray, resolution: int, max_depth: float) -> np.ndarray:
+    """Mean depth of each cell as a share of ``max_depth``, quantised (rounded) to uint8.
+
+    :param depth: ``(B, H, W)`` metres
+    :param resolution: cells per side
+    :param max_depth: depth that maps to 255
+    :return: uint8 ``(B, resolution, resolution)``
+    """
+    dep = np.asarray(depth, dtype=np.float32)
+    batch, height, width = dep.shape
+    rows, cols = _bins(height, resolution), _bins(width, resolution)
+    n_cells = resolution * resolution
+    cell = (rows[:, None] * resolution + cols[None, :]).ravel()
+    flat = (np.arange(batch, dtype=np.int64)[:, None] * n_cells + cell[None]).ravel()
+    sums = np.bincount(flat, weights=dep.reshape(batch, -1).ravel(), minlength=batch * n_cells)
+    area = np.bincount(cell, minlength=n_cells)
+    mean = (sums.reshape(batch, n_cells) / area).astype(np.float32).reshape(batch, resolution, resolution)
+    return np.round(np.clip(mean / max_depth, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def pooled_table(
+    segmentation: np.ndarray,
+    depth: np.ndarray,
+    n_labels: int,
+    resolution: int,
+    max_depth: float,
+    areas: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """The :data:`POOLED_KEYS` of every pose of an observation table.
+
+    :param segmentation: ``(n_poses, H, W)`` label ids
+    :param depth: ``(n_poses, H, W)`` metres
+    :param n_labels: number of labels
+    :param resolution: cells per side
+    :param max_depth: depth that maps to 255
+    :param areas: the table's label shares (``ObservationTable.areas``), if already computed
+    :return: ``pooled_segmentation`` uint8 ``(n_poses, r * r * n_labels)``, ``pooled_depth`` uint8
+        ``(n_poses, r * r)``, ``label_shares`` float32 ``(n_poses, n_labels)``
+    """
+    n = segmentation.shape[0]
+    seg = np.empty((n, resolution * resolution * n_labels), dtype=np.uint8)
+    dep = np.empty((n, resolution * resolution), dtype=np.uint8)
+    for start in range(0, n, _CHUNK):
+        stop = min(start + _CHUNK, n)
+        seg[start:stop] = pool_segmentation(segmentation[start:stop], n_labels, resolution).reshape(stop - start, -1)
+        dep[start:stop] = pool_depth(depth[start:stop], resolution, max_depth).reshape(stop - start, -1)
+    return {
+        "pooled_segmentation": seg,
+        "pooled_depth": dep,
+        "label_shares": label_areas(segmentation, n_labels) if areas is None else areas,
+    }
+
+
+def pooled_spaces(n_labels: int, resolution: int) -> dict[str, spaces.Box]:
+    """Observation spaces of the :data:`POOLED_KEYS`.
+
+    :param n_labels: number of labels
+    :param resolution: cells per side
+    """
+    cells = resolution * resolution
+    return {
+        "pooled_segmentation": spaces.Box(0, 255, (cells * n_labels,), np.uint8),
+        "pooled_depth": spaces.Box(0, 255, (cells,), np.uint8),
+        "label_shares": spaces.Box(0.0, 1.0, (n_labels,), np.float32),
+    }
+
+
+def pooled_bytes(n_labels: int, resolution: int) -> int:
+    """Bytes of the :data:`POOLED_KEYS` of one observation.
+
+    :param n_labels: number of labels
+    :param resolution: cells per side
+    """
+    return resolution * resolution * (n_labels + 1) + 4 * n_labels
+
+
+__all__ = ["POOLED_KEYS", "pool_depth", "pool_segmentation", "pooled_bytes", "pooled_spaces", "pooled_table"]
