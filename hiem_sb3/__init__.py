@@ -7,6 +7,7 @@ from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.vec_env import ObjectSearchVecEnv, make_vec_env
 from hiem_sb3.hiem import HIEM, HIEMPolicy
 from hiem_sb3.option_critic import OptionCritic, OptionCriticPolicy
+from hiem_sb3.pretrained import list_pretrained, load_pretrained, pretrained_info
 
 __version__ = "0.1.0"
 
@@ -23,9 +24,12 @@ __all__ = [
     "RandomPolicy",
     "__version__",
     "evaluate",
+    "list_pretrained",
+    "load_pretrained",
     "load_episodes",
     "make_vec_env",
     "make_episodes",
+    "pretrained_info",
     "save_episodes",
     "wrap_history",
 ]

@@ -1,0 +1,51 @@
+"""Shipped agents: listing, manifests, loading, and the save/load round trip behind them."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hiem_sb3.pretrained as pretrained
+from hiem_sb3 import HIEM, evaluate
+
+from .conftest import tiny_spec
+
+
+def test_unknown_name_names_the_valid_ones(monkeypatch, tmp_path):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    with pytest.raises(ValueError, match=r"no pretrained agent 'nope'; valid names: \(none shipped\)"):
+        pretrained.load_pretrained("nope")
+
+
+def test_save_list_and_load_round_trip(monkeypatch, tmp_path):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    env = gym.make("ObjectSearch-v0", scene=tiny_spec(), resolution=16)
+    model = HIEM("CnnPolicy", env, learning_starts=20, buffer_size=200, policy_kwargs={"net_arch": 16}, seed=0)
+    model.learn(60)
+    pretrained.save_pretrained(model, "tiny-hiem", {"scene": "tiny"}, out_dir=tmp_path, results={"spl": 0.5})
+    (tmp_path / "orphan.json").write_text("{}")  # a manifest without its model is not listed
+    assert pretrained.list_pretrained() == ["tiny-hiem"]
+    info = pretrained.pretrained_info("tiny-hiem")
+    assert info["algo"] == "HIEM" and info["env_kwargs"] == {"scene": "tiny"} and info["results"] == {"spl": 0.5}
+    loaded = pretrained.load_pretrained("tiny-hiem", env=env)
+    assert isinstance(loaded, HIEM)
+    for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    obs, _ = env.reset(seed=3)
+    act_a, _ = model.predict(obs, deterministic=True)
+    act_b, _ = loaded.predict(obs, deterministic=True)
+    assert np.array_equal(act_a, act_b)
+    env.close()
+
+
+@pytest.mark.parametrize("name", pretrained.list_pretrained())
+def test_every_shipped_agent_loads_and_runs(name):
+    info = pretrained.pretrained_info(name)
+    assert (pretrained.PRETRAINED_DIR / f"{name}.zip").stat().st_size <= 5 * 2**20
+    env = gym.make("ObjectSearch-v0", **info["env_kwargs"])
+    model = pretrained.load_pretrained(name, env=env)
+    res = evaluate(model, env, n_episodes=2, seed=0, deterministic=False, exploration_rate=0.05)
+    assert 0.0 <= res["success_rate"] <= 1.0
+    env.close()
