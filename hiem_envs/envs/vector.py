@@ -131,7 +131,9 @@ class ObjectSearchVectorEnv(VectorEnv):
             assert t.segmentation is not None and t.depth is not None
             r = self.pooled_resolution
             self._pooled = pooled_table(t.segmentation, t.depth, N_LABELS, r, env.camera.max_depth, t.areas)
-            self.single_observation_space = spaces.Dict({**env.observation_space.spaces, **pooled_spaces(N_LABELS, r)})
+            base = env.observation_space
+            assert isinstance(base, spaces.Dict)
+            self.single_observation_space = spaces.Dict({**base.spaces, **pooled_spaces(N_LABELS, r)})
         self.single_action_space = env.action_space
         self.observation_space = batch_space(self.single_observation_space, n)
         self.action_space = batch_space(env.action_space, n)
