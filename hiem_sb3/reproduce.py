@@ -89,6 +89,7 @@ class Settings:
     """Everything the reproduction depends on.
 
     :param scene: ``ObjectSearch-v0`` scene preset
+    :param resolution: image side (32: the published table's, and the packaged perception model's)
     :param seed: seed of every algorithm (and of the Random baseline)
     :param episodes_seed: seed of the fixed evaluation episodes
     :param n_eval_episodes: number of fixed evaluation episodes (the paper: 100)
@@ -115,6 +116,7 @@ class Settings:
     """
 
     scene: str = "apartment"
+    resolution: int = 32
     seed: int = 0
     episodes_seed: int = 2021
     n_eval_episodes: int = 100
@@ -188,7 +190,12 @@ def make_env(settings: Settings, kind: str, perception: bool = False) -> gym.Env
     :param kind: the method kind
     :param perception: segmentation and depth predicted from RGB instead of ground truth
     """
-    env = gym.make("ObjectSearch-v0", scene=settings.scene, max_episode_steps=settings.max_episode_steps)
+    env = gym.make(
+        "ObjectSearch-v0",
+        scene=settings.scene,
+        resolution=settings.resolution,
+        max_episode_steps=settings.max_episode_steps,
+    )
     if perception:
         from hiem_envs.perception import PredictedPerception
 
@@ -319,7 +326,13 @@ def settings_conflicts(previous: dict[str, Any], current: dict[str, Any], out: P
     :param current: this run's settings, JSON-safe
     :param out: the folder
     """
-    changed = sorted(k for k in set(previous) | set(current) if k != "methods" and previous.get(k) != current.get(k))
+    # a setting added since the folder was written had its default value then
+    defaults = {k: v for k, v in _clean(asdict(Settings())).items() if k != "methods"}
+    changed = sorted(
+        k
+        for k in set(previous) | set(current)
+        if k != "methods" and previous.get(k, defaults.get(k)) != current.get(k, defaults.get(k))
+    )
     before, now = previous.get("methods", {}), current.get("methods", {})
     for key in sorted(set(before) & set(now)):
         if before[key] != now[key] and (out / "methods" / key / "result.json").exists():

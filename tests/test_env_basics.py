@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import hiem_envs
+from hiem_envs.envs.object_search import DEFAULT_RESOLUTION
 from hiem_envs.grid import HEADINGS
 from hiem_envs.scenes.catalogue import LABEL_IDS, LABELS, OBJECT_LABELS
 
@@ -54,7 +55,7 @@ def test_checkers_pass(studio_env):
 
 def test_observation_contents(studio_env):
     obs, _ = studio_env.reset(seed=3)
-    assert obs["rgb"].dtype == np.uint8 and obs["rgb"].shape == (32, 32, 3)
+    assert obs["rgb"].dtype == np.uint8 and obs["rgb"].shape == (DEFAULT_RESOLUTION, DEFAULT_RESOLUTION, 3)
     assert obs["segmentation"].dtype == np.uint8 and obs["segmentation"].max() < hiem_envs.N_LABELS
     assert obs["depth"].dtype == np.float32
     assert 0.05 < obs["depth"].min() and obs["depth"].max() <= 10.0

@@ -115,3 +115,12 @@ def test_settings_conflicts_only_count_saved_rows(tmp_path: Path) -> None:
     (tmp_path / "methods" / "hiem").mkdir(parents=True)
     (tmp_path / "methods" / "hiem" / "result.json").write_text("{}")
     assert reproduce.settings_conflicts(base, changed, tmp_path) == ["methods.hiem"]
+
+
+def test_a_setting_added_since_a_folder_was_written_counts_as_its_default(tmp_path: Path) -> None:
+    # folders written before Settings.resolution existed were 32 px runs: they still resume
+    current = {"seed": 0, "resolution": 32, "methods": {}}
+    older = {"seed": 0, "methods": {}}
+    assert reproduce.settings_conflicts(older, current, tmp_path) == []
+    assert reproduce.settings_conflicts(older, {**current, "resolution": 40}, tmp_path) == ["resolution"]
+    assert FULL.resolution == QUICK.resolution == 32  # the packaged perception model's

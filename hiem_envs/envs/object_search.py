@@ -28,7 +28,9 @@ from hiem_envs.scenes.presets import resolve_scene
 from hiem_envs.scenes.spec import SceneSpec
 from hiem_envs.sim.bullet import RENDERERS, BulletScene, Camera
 
-DEFAULT_RESOLUTION = 32
+#: 40 px: SB3's NatureCNN (what MultiInputPolicy puts on ``rgb``) needs at least 36; 40 is a multiple of 8
+#: (the perception network's strides) and splits into HIEM's 10 x 10 maps in whole 4 x 4 blocks
+DEFAULT_RESOLUTION = 40
 MIN_RESOLUTION = 8
 DEFAULT_SUCCESS_THRESHOLD = 0.05
 AUTO_THRESHOLD_FRACTION = 0.6
