@@ -29,6 +29,8 @@ from gymnasium import spaces
 from gymnasium.wrappers import FilterObservation, FrameStackObservation
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+from hiem_envs.memory import check_memory
+from hiem_sb3.common.networks import HighLevelNetwork
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
     downsample_depth,
@@ -36,7 +38,6 @@ from hiem_sb3.common.subgoals import (
     quantize_depth,
     quantize_shares,
 )
-from hiem_sb3.hiem.policies import HighLevelNetwork
 
 #: keys of the observation the baselines see (the same inputs as HIEM: no RGB)
 INPUT_KEYS = ("segmentation", "depth", "target")
@@ -52,8 +53,17 @@ def wrap_history(env: gym.Env, history: int = HISTORY_LENGTH) -> gym.Env:
     :param history: number of stacked observations (4 in the paper); 1 disables stacking
     :return: the wrapped env
     """
+    if isinstance(history, bool) or not isinstance(history, int | np.integer):
+        raise TypeError(f"history must be an int, got {type(history).__name__}")
     if history < 1:
         raise ValueError(f"history must be >= 1, got {history}")
+    space = env.observation_space
+    if isinstance(space, spaces.Dict) and all(k in space.spaces for k in INPUT_KEYS):
+        frame = sum(
+            int(np.prod(space[k].shape or (1,))) * np.dtype(space[k].dtype or np.int64).itemsize for k in INPUT_KEYS
+        )
+        # the wrapper keeps ``history`` frames and returns a stacked copy of them
+        check_memory(lambda history: 2 * history * frame, {"history": int(history)}, "the frame stack of one env")
     wrapped: gym.Env = FilterObservation(env, list(INPUT_KEYS))
     if history > 1:
         wrapped = FrameStackObservation(wrapped, history, padding_type="reset")

@@ -15,8 +15,8 @@ from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
 from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.networks import check_object_search_space
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
-from hiem_sb3.hiem.policies import check_object_search_space
 from hiem_sb3.option_critic.policies import OptionCriticPolicy
 
 

@@ -10,8 +10,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from hiem_sb3.common.networks import HighLevelNetwork, check_object_search_space
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
-from hiem_sb3.hiem.policies import HighLevelNetwork, check_object_search_space
 
 
 class OptionCriticNetwork(nn.Module):
