@@ -11,7 +11,15 @@ import torch as th
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
-from hiem_sb3 import HIEM, HIEMTrunkExtractor, ObjectSearchVecEnv, OraclePolicy, evaluate, make_vec_env
+from hiem_sb3 import (
+    HIEM,
+    HIEMTrunkExtractor,
+    ObjectSearchVecEnv,
+    OptionCritic,
+    OraclePolicy,
+    evaluate,
+    make_vec_env,
+)
 from tests.conftest import tiny_spec
 from tests.test_vector_env import assert_same
 
@@ -82,7 +90,7 @@ def test_same_as_sb3_make_vec_env() -> None:
     theirs.close()
 
 
-def test_sb3_algorithms_and_hiem_learn_on_it() -> None:
+def test_sb3_algorithms_hiem_and_option_critic_learn_on_it() -> None:
     env = make_vec_env("ObjectSearch-v0", n_envs=4, seed=0, env_kwargs={"scene": tiny_spec(), "resolution": 16})
     trunk = {
         "features_extractor_class": HIEMTrunkExtractor,
@@ -97,7 +105,11 @@ def test_sb3_algorithms_and_hiem_learn_on_it() -> None:
         "CnnPolicy", env, learning_starts=64, train_freq=4, batch_size=16, policy_kwargs={"net_arch": 32}, seed=0
     )
     hiem.learn(400)
-    for model in (ppo, dqn, hiem):
+    oc = OptionCritic(
+        "CnnPolicy", env, learning_starts=64, train_freq=4, batch_size=16, policy_kwargs={"net_arch": 32}, seed=0
+    )
+    oc.learn(256)
+    for model in (ppo, dqn, hiem, oc):
         assert model.num_timesteps >= 256
         assert len(model.ep_info_buffer) > 0  # the VecMonitor's episodes reached SB3's logger
     assert hiem.replay_buffer.n_envs == 4 and hiem.replay_buffer.size() > 0
