@@ -22,6 +22,7 @@ from hiem_envs.cache import (
     save_table,
 )
 from hiem_envs.grid import ACTIONS, N_ACTIONS, N_HEADINGS, PoseGrid, clearance_mask, largest_component, obstacle_boxes
+from hiem_envs.memory import check_memory
 from hiem_envs.scenes.catalogue import LABELS, N_LABELS, label_id
 from hiem_envs.scenes.layout import ROBOT_HEIGHT, ROBOT_RADIUS
 from hiem_envs.scenes.presets import resolve_scene
@@ -32,6 +33,10 @@ from hiem_envs.sim.bullet import RENDERERS, BulletScene, Camera
 #: (the perception network's strides) and splits into HIEM's 10 x 10 maps in whole 4 x 4 blocks
 DEFAULT_RESOLUTION = 40
 MIN_RESOLUTION = 8
+#: bytes per pixel of a pose kept in the observation cache (rgb 3 + segmentation 1 + depth 4)
+CACHED_BYTES_PER_PIXEL = 8
+#: bytes per pixel of one render in flight (pybullet's rgba, depth and segmentation buffers, and our copies)
+RENDER_BYTES_PER_PIXEL = 32
 DEFAULT_SUCCESS_THRESHOLD = 0.05
 AUTO_THRESHOLD_FRACTION = 0.6
 
@@ -48,6 +53,18 @@ def auto_thresholds(
     """
     best = np.asarray(best_shares, dtype=np.float32)
     return np.where(best > 0, np.minimum(cap, fraction * best), cap).astype(np.float32)
+
+
+def observation_bytes(n_poses: int, resolution: int, cache: str = "memory") -> int:
+    """Bytes an env's observations need: the per-pose cache (unless ``cache="none"``), one render, label shares.
+
+    :param n_poses: free poses of the scene
+    :param resolution: image side in pixels
+    :param cache: ``"memory"``, ``"disk"`` or ``"none"``
+    """
+    pixels = resolution * resolution
+    kept = n_poses * pixels * CACHED_BYTES_PER_PIXEL if cache != "none" else 0
+    return kept + pixels * RENDER_BYTES_PER_PIXEL + n_poses * N_LABELS * 4
 
 
 ObsType = dict[str, Any]
@@ -137,6 +154,14 @@ class ObjectSearchEnv(gym.Env[ObsType, np.int64]):
         if not free.any():
             raise ValueError("the scene has no free cell for the robot")
         self.grid = PoseGrid(free)
+        # checked before the pybullet client and the cache exist, so a refusal leaves nothing behind
+        n_poses = self.grid.n_poses
+        check_memory(
+            lambda resolution: observation_bytes(n_poses, resolution, self.cache_mode),
+            {"resolution": int(resolution)},
+            f"the observations of {n_poses:,} poses (cache={self.cache_mode!r})",
+            minimums={"resolution": MIN_RESOLUTION},
+        )
         self._world = self.grid.world_poses()
         self.sim = BulletScene(self.spec_scene, self.camera, renderer)
         self._visible = self.sim.in_view(self._world)  # per pose, the bodies worth drawing

@@ -17,6 +17,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
+from hiem_envs.memory import check_memory
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 
 
@@ -82,12 +83,22 @@ class HIEMReplayBuffer(ReplayBuffer):
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("HIEMReplayBuffer shares frames already; optimize_memory_usage must be False")
-        BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         assert isinstance(observation_space, spaces.Dict)
         target_space = observation_space["target"]
         assert isinstance(target_space, spaces.Discrete)
-        self.n_labels = int(target_space.n)
-        self.n_subgoals = n_subgoals or len(default_subgoal_label_ids(self.n_labels)) + 1
+        n_labels = int(target_space.n)
+        n_subgoals = n_subgoals or len(default_subgoal_label_ids(n_labels)) + 1
+        # before any array exists: a refused size leaves nothing half-built
+        check_memory(
+            lambda buffer_size, history: self.memory_needed(
+                buffer_size, n_envs, resolution, history, n_labels, n_subgoals
+            ),
+            {"buffer_size": int(buffer_size), "history": int(history)},
+            f"HIEMReplayBuffer ({n_envs} envs, {resolution} x {resolution} maps of {n_labels} labels)",
+        )
+        BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        self.n_labels = n_labels
+        self.n_subgoals = n_subgoals
         self.resolution = resolution
         self.history = history
         self.optimize_memory_usage = False
@@ -118,6 +129,24 @@ class HIEMReplayBuffer(ReplayBuffer):
         self._frame_pos = np.zeros(n, dtype=np.int64)
         self._history = np.zeros((n, history), dtype=np.int32)
         self._episode_start = np.ones(n, dtype=bool)
+
+    @staticmethod
+    def memory_needed(
+        buffer_size: int, n_envs: int, resolution: int, history: int, n_labels: int, n_subgoals: int
+    ) -> int:
+        """Bytes the arrays of a buffer with these sizes take (what :meth:`memory_bytes` reports once built).
+
+        :param buffer_size: transitions per env
+        :param n_envs: number of envs
+        :param resolution: side of the downsampled maps
+        :param history: frames per stacked observation
+        :param n_labels: labels of the catalogue
+        :param n_subgoals: sub-goals including "random"
+        """
+        frames = (2 * buffer_size + 2 * history) * n_envs * resolution * resolution * (n_labels + 1)
+        # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool
+        rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals)
+        return int(frames + rows + n_envs * (4 * history + 8 + 1))  # + ring positions, history, episode starts
 
     def memory_bytes(self) -> int:
         """Bytes held by the buffer's arrays (allocated, whether filled or not)."""

@@ -13,8 +13,10 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
+from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
 from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of
+from hiem_sb3.common.subgoals import HISTORY_LENGTH
 
 StateT = TypeVar("StateT", bound=tuple[Any, ...])
 
@@ -106,6 +108,35 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         )
         self._train_state: Any = None  # the training loop's hierarchy (a predict state)
         self._step_cache: dict[str, Any] = {}  # what _sample_action hands to _store_transition
+        self._check_memory()
+
+    #: fully connected layers whose input is a whole frame stack (HIEM: 3 networks x 2 inputs x
+    #: online and target), each with weights, gradients and optimiser state: the networks' share
+    #: of memory that grows with ``history`` x ``resolution``^2
+    _STACK_LAYERS = 12
+
+    def _check_memory(self) -> None:
+        """Refuse a ``buffer_size`` or ``history`` whose replay buffer and networks would not fit,
+        before either is built (:func:`hiem_envs.memory.check_memory`)."""
+        space = self.observation_space
+        if not isinstance(space, spaces.Dict) or not isinstance(space.spaces.get("target"), spaces.Discrete):
+            return  # the subclass refuses the space itself
+        kwargs = self.policy_kwargs
+        res = int(kwargs.get("resolution", 10))
+        hidden = kwargs.get("net_arch", 256)
+        hidden = int(hidden) if isinstance(hidden, int | np.integer) else 256
+        n_labels = int(space["target"].n)  # type: ignore[attr-defined]
+        n_envs = self.n_envs
+
+        def need(buffer_size: int, history: int) -> int:
+            nets = self._STACK_LAYERS * 3 * 4 * history * res * res * hidden
+            return nets + HIEMReplayBuffer.memory_needed(buffer_size, n_envs, res, history, n_labels, n_labels + 1)
+
+        check_memory(
+            need,
+            {"buffer_size": int(self.buffer_size), "history": int(kwargs.get("history", HISTORY_LENGTH))},
+            f"{type(self).__name__}'s replay buffer and networks ({n_envs} envs, {res} x {res} maps)",
+        )
 
     # ------------------------------------------------------------------ set-up
     def _setup_replay(self, n_subgoals: int) -> None:
