@@ -146,3 +146,26 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="indices=None"):
         vec.set_attr("renderer", "tiny", indices=[0])
     vec.close()
+
+
+def test_hiem_on_it_stores_what_hiem_on_one_single_env_stores() -> None:
+    """One env: the shared vector env and SB3's own wrapping of a single env give HIEM the same
+    transitions, bit for bit (with more envs the random streams are shared, so only statistics match)."""
+    kwargs = {"scene": tiny_spec(), "resolution": 16, "max_episode_steps": 40}
+    hiem_kwargs: dict[str, Any] = {
+        "learning_starts": 50,
+        "train_freq": 4,
+        "batch_size": 16,
+        "policy_kwargs": {"net_arch": 16},
+        "seed": 0,
+    }
+    models = []
+    for env in (make_vec_env("ObjectSearch-v0", n_envs=1, env_kwargs=kwargs), gym.make("ObjectSearch-v0", **kwargs)):
+        model = HIEM("CnnPolicy", env, **hiem_kwargs)
+        model.learn(300)
+        models.append(model)
+        env.close()
+    a, b = (m.replay_buffer for m in models)
+    assert a.size() == b.size() == 300 and a.rewards.sum() > 0
+    for name in ("frame_seg", "frame_depth", "obs_frames", "actions", "subgoals", "rewards", "dones", "timeouts"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
