@@ -135,7 +135,7 @@ def test_bad_arguments_fail_before_the_scene_is_built(monkeypatch: pytest.Monkey
         gym.make_vec("ObjectSearch-v0", 0, scene=tiny_spec())
     with pytest.raises(TypeError, match="num_envs must be an int"):
         ObjectSearchVectorEnv(num_envs=2.0, scene=tiny_spec())  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match=r"too large for memory.*GiB"):
+    with pytest.raises(ValueError, match=r"num_envs=1000000000 would need .* GiB .* the largest num_envs that fits is"):
         gym.make_vec("ObjectSearch-v0", 10**9, scene=tiny_spec())
     with pytest.raises(TypeError, match=r"unknown ObjectSearch-v0 arguments \['resolutoin'\].*valid arguments"):
         gym.make_vec("ObjectSearch-v0", 2, scene=tiny_spec(), resolutoin=16)

@@ -9,7 +9,6 @@ all N episodes with array look-ups. Sub-env by sub-env it gives exactly what N
 from __future__ import annotations
 
 import inspect
-import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -22,6 +21,7 @@ from gymnasium.vector.utils import batch_space
 
 from hiem_envs.envs.object_search import DEFAULT_RESOLUTION, ObjectSearchEnv
 from hiem_envs.grid import ACTIONS, N_ACTIONS
+from hiem_envs.memory import check_memory
 from hiem_envs.pooling import pooled_bytes, pooled_spaces, pooled_table
 from hiem_envs.scenes.catalogue import LABELS, N_LABELS
 
@@ -32,21 +32,6 @@ _BYTES_PER_PIXEL = 2 * (3 + 1 + 4)
 _STATE_BYTES = 4096
 
 _INFO_KEYS = ("pose", "target_name", "is_success", "collided", "shortest_path_length", "start_shortest_path_length")
-
-
-def available_memory() -> int | None:
-    """Bytes of memory available to new allocations (Linux ``MemAvailable``), None if unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 class ObjectSearchVectorEnv(VectorEnv):
@@ -233,15 +218,13 @@ class ObjectSearchVectorEnv(VectorEnv):
     def _check_memory(cls, num_envs: int, resolution: Any, pooled: int | None) -> None:
         if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or resolution < 1:
             resolution = DEFAULT_RESOLUTION  # the env reports a bad resolution itself
-        need = cls.memory_needed(num_envs, int(resolution), pooled)
-        avail = available_memory()
-        if avail is not None and need > avail:
-            per = cls.memory_needed(1, int(resolution), pooled)
-            raise ValueError(
-                f"num_envs={num_envs} is too large for memory: at resolution {resolution} it needs about "
-                f"{need / 2**30:.1f} GiB ({per / 2**10:.1f} KiB per sub-env) and {avail / 2**30:.1f} GiB "
-                f"is available; use at most {max(avail // per, 1)} sub-envs or a lower resolution"
-            )
+        res = int(resolution)
+        check_memory(
+            lambda num_envs: cls.memory_needed(num_envs, res, pooled),
+            {"num_envs": num_envs},
+            f"the observation batches of the sub-envs ({cls.memory_needed(1, res, pooled) / 2**10:.1f} KiB each "
+            f"at resolution {res})",
+        )
 
     # -- observations and infos --------------------------------------------------------------
     def _observations(self, poses: np.ndarray, slots: np.ndarray) -> dict[str, np.ndarray]:
@@ -594,4 +577,4 @@ class ObjectSearchVectorEnv(VectorEnv):
         return f"ObjectSearchVectorEnv({self.env.spec_scene.name}, num_envs={self.num_envs})"
 
 
-__all__ = ["ObjectSearchVectorEnv", "available_memory"]
+__all__ = ["ObjectSearchVectorEnv"]
