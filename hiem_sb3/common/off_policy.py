@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
 from copy import deepcopy
 from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -16,9 +19,11 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
 from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of
+from hiem_sb3.common.staged import check_parts, copy_parts, load_source, set_frozen
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
 
 StateT = TypeVar("StateT", bound=tuple[Any, ...])
+SelfAlgo = TypeVar("SelfAlgo", bound="ObjectSearchOffPolicyAlgorithm")
 
 
 class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
@@ -52,6 +57,8 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     """
 
     replay_buffer: HIEMReplayBuffer  # type: ignore[assignment]
+    #: policy parts that ``learn`` leaves as they are (:meth:`init_from`); saved with the model
+    frozen_parts: tuple[str, ...] = ()
     resolution: int
     history: int
     n_labels: int
@@ -118,7 +125,7 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     def _check_memory(self) -> None:
         """Refuse a ``buffer_size`` or ``history`` whose replay buffer and networks would not fit,
         before either is built (:func:`hiem_envs.memory.check_memory`)."""
-        space = self.observation_space
+        space = getattr(self, "observation_space", None)  # absent in load(), which checks nothing new
         if not isinstance(space, spaces.Dict) or not isinstance(space.spaces.get("target"), spaces.Discrete):
             return  # the subclass refuses the space itself
         kwargs = self.policy_kwargs
@@ -137,6 +144,49 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
             {"buffer_size": int(self.buffer_size), "history": int(kwargs.get("history", HISTORY_LENGTH))},
             f"{type(self).__name__}'s replay buffer and networks ({n_envs} envs, {res} x {res} maps)",
         )
+
+    # ------------------------------------------------------------------ staged training
+    def init_from(
+        self: SelfAlgo,
+        source: str | os.PathLike[str] | BaseAlgorithm,
+        parts: Sequence[str],
+        freeze: Sequence[str] = (),
+    ) -> SelfAlgo:
+        """Start from parts of a saved model, and freeze some: the authors' staged training.
+
+        For example the HIEM stage of the paper, from an h-DQN with its proxy frozen:
+        ``HIEM("CnnPolicy", env).init_from("hdqn.zip", parts=("high", "proxy"), freeze=("proxy",))``.
+        Parts are dotted module paths of the policy (HIEM: ``"high"``, ``"low"``, ``"proxy"``, or a
+        piece such as ``"high.term_head"``); each one's target network is copied too. Frozen parts
+        get no gradient in ``learn`` and stay frozen through ``save`` / ``load``.
+
+        :param source: a model of the same class and sizes, or the path of its saved ``.zip``
+        :param parts: parts to copy
+        :param freeze: parts to freeze (copied or not)
+        :return: this model, so that the call chains
+        """
+        parts, frozen = check_parts(self.policy, parts), check_parts(self.policy, freeze)
+        src = load_source(source, type(self))
+        copy_parts(self.policy, src.policy, parts)
+        self.frozen_parts = tuple(dict.fromkeys((*self.frozen_parts, *frozen)))
+        set_frozen(self.policy, self.frozen_parts)
+        return self
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``; then the frozen parts are frozen again (``load`` calls this).
+
+        :param load_path_or_dict: saved model or dict of parameters
+        :param exact_match: require every parameter
+        :param device: torch device
+        """
+        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        self.frozen_parts = tuple(self.frozen_parts)  # SB3's JSON save turns tuples into lists
+        set_frozen(self.policy, self.frozen_parts)
 
     # ------------------------------------------------------------------ set-up
     def _setup_replay(self, n_subgoals: int) -> None:
