@@ -1,70 +1,254 @@
-"""Training throughput of HIEM.learn against SB3's DQN (MultiInputPolicy) on ObjectSearch-v0.
+"""Training throughput on ObjectSearch-v0: the shared vector env and batched HIEM (issue 10's bars).
 
-Both learn on the same env with the same train frequency, batch size, learning starts and
-torch threads, one after the other in this process; prints env steps/s and their ratio
-(HIEM / DQN; the bar is >= 0.5, HIEM updating four networks where DQN updates one).
+Everything is measured in this one run, on the same machine, as ratios against baselines
+measured alongside (the machine may be shared: only the ratios are meaningful):
 
-    python benchmarks/train_throughput.py [--steps 5000] [--train-freq 4] [--batch-size 64]
+``env`` part
+  - building ``gym.make_vec("ObjectSearch-v0", 256)`` against one ``gym.make`` env: wall time
+    and resident memory, each in a fresh process, with a warm disk cache (bar: <= 1.5x both);
+  - stepping the native vector env of 64 with random actions against a ``SyncVectorEnv`` of 64
+    single envs sharing the warm disk cache (bar: >= 5x).
+
+``train`` part (hidden 128, batch 64, at replay ratios 0.64, 1 and 2; see
+:mod:`hiem_sb3.common.replay_ratio`)
+  - HIEM with one env at the authors' settings (a batch of 64 every 100 frames, ratio 0.64);
+  - HIEM through :func:`hiem_sb3.make_vec_env` (with the per-pose pooled keys) at each ``--n-envs``
+    (ratio 0.64), then at the best N at every ratio;
+  - SB3's DQN with :class:`hiem_sb3.HIEMTrunkExtractor` (one frame, no history) on the same vector
+    env, same N and replay ratio.
+
+Frames/s are env frames per second of ``learn`` once learning has started (after a warm-up of
+``learning_starts`` frames). Bars at ratio 0.64: HIEM (best N) >= 10x one-env HIEM, >= 1.0x DQN.
+
+    python benchmarks/train_throughput.py [--part all|env|train] [--frames 20000] [--n-envs 16,64,256]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import resource
+import subprocess
+import sys
 import time
+from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
-from hiem_sb3 import HIEM
+from hiem_sb3 import HIEM, HIEMTrunkExtractor, make_vec_env
+from hiem_sb3.common.replay_ratio import AUTHORS_REPLAY_RATIO, replay_ratio, replay_ratio_kwargs
 
 
-def make_env(args: argparse.Namespace) -> gym.Env:
-    return gym.make("ObjectSearch-v0", scene=args.scene, resolution=args.resolution)
+def _rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
 
 
-def steps_per_second(model: HIEM | DQN, steps: int) -> float:
+def _build_child(n_envs: int, scene: str, resolution: int | None) -> None:
+    """(In a fresh process) build one env or a vector env and print seconds and memory as JSON."""
+    kwargs: dict[str, Any] = {"scene": scene, "cache": "disk"}
+    if resolution is not None:
+        kwargs["resolution"] = resolution
+    before = _rss_mib()
     start = time.perf_counter()
-    model.learn(steps)
-    return steps / (time.perf_counter() - start)
+    if n_envs == 0:
+        env: Any = gym.make("ObjectSearch-v0", **kwargs)
+        env.reset(seed=0)
+    else:
+        env = gym.make_vec("ObjectSearch-v0", n_envs, vectorization_mode="vector_entry_point", **kwargs)
+        env.reset(seed=0)
+    seconds = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"seconds": seconds, "memory_mib": peak - before, "rss_mib": _rss_mib() - before}))
+    env.close()
+
+
+def build_cost(n_envs: int, args: argparse.Namespace) -> dict[str, float]:
+    """Build time and memory of one env (``n_envs=0``) or a vector env, in a fresh process."""
+    cmd = [sys.executable, __file__, "--_build", str(n_envs), "--scene", args.scene]
+    if args.resolution is not None:
+        cmd += ["--resolution", str(args.resolution)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def env_kwargs(args: argparse.Namespace, **extra: Any) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {"scene": args.scene, "cache": "disk", **extra}
+    if args.resolution is not None:
+        kwargs["resolution"] = args.resolution
+    return kwargs
+
+
+def step_rate(env: gym.vector.VectorEnv, steps: int) -> float:
+    """Env frames per second of random actions."""
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.integers(6, size=(steps, env.num_envs))
+    start = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return steps * env.num_envs / (time.perf_counter() - start)
+
+
+def env_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    build_cost(0, args)  # warms the disk cache
+    one, many = build_cost(0, args), build_cost(256, args)
+    results["build"] = {"one_env": one, "vector_256": many}
+    print(
+        f"build: one env {one['seconds']:.2f} s, {one['memory_mib']:.0f} MiB; vector env of 256 "
+        f"{many['seconds']:.2f} s, {many['memory_mib']:.0f} MiB -> time x{many['seconds'] / one['seconds']:.2f}, "
+        f"memory x{many['memory_mib'] / one['memory_mib']:.2f} (bar <= 1.5 both)",
+        flush=True,
+    )
+    n = args.sync_envs
+    native = gym.make_vec("ObjectSearch-v0", n, vectorization_mode="vector_entry_point", **env_kwargs(args))
+    start = time.perf_counter()
+    sync = gym.make_vec("ObjectSearch-v0", n, vectorization_mode="sync", **env_kwargs(args))
+    sync_build = time.perf_counter() - start
+    native_fps, sync_fps = step_rate(native, args.env_steps), step_rate(sync, max(args.env_steps // 10, 20))
+    results["step"] = {"n_envs": n, "native_fps": native_fps, "sync_fps": sync_fps, "sync_build_s": sync_build}
+    print(
+        f"step, {n} envs: native {native_fps:,.0f} frames/s, SyncVectorEnv {sync_fps:,.0f} frames/s "
+        f"-> x{native_fps / sync_fps:.1f} (bar >= 5); the SyncVectorEnv took {sync_build:.0f} s to build",
+        flush=True,
+    )
+    native.close()
+    sync.close()
+
+
+def trunk_kwargs(hidden: int) -> dict[str, Any]:
+    return {
+        "features_extractor_class": HIEMTrunkExtractor,
+        "features_extractor_kwargs": {"hidden": hidden},
+        "net_arch": [],
+    }
+
+
+def learn_rate(model: BaseAlgorithm, frames: int) -> float:
+    """Env frames per second of ``learn`` after the warm-up (``learning_starts`` plus one update period)."""
+    model.learn(model.learning_starts + 2 * model.n_envs * model.train_freq.frequency)  # type: ignore[attr-defined]
+    start = time.perf_counter()
+    model.learn(frames, reset_num_timesteps=False)
+    return frames / (time.perf_counter() - start)
+
+
+def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    hidden, batch = args.hidden, args.batch_size
+    common = {"learning_starts": args.learning_starts, "seed": 0}
+
+    def hiem(env: Any, n_envs: int, knobs: dict[str, Any]) -> HIEM:
+        # HIEM's buffer_size counts transitions per env, DQN's (SB3's) in all: the same total replay
+        buffer = max(args.buffer_size // n_envs, 1)
+        return HIEM("CnnPolicy", env, policy_kwargs={"net_arch": hidden}, buffer_size=buffer, **knobs, **common)
+
+    rows: list[dict[str, Any]] = []
+
+    def record(name: str, n_envs: int, ratio: float, fps: float, knobs: dict[str, Any]) -> None:
+        row = {"method": name, "n_envs": n_envs, "replay_ratio": ratio, "frames_per_s": fps, **knobs}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+    # one env, the authors' settings: a batch of 64 every 100 frames
+    knobs = replay_ratio_kwargs(AUTHORS_REPLAY_RATIO, 1, batch)
+    single = gym.make("ObjectSearch-v0", **env_kwargs(args))
+    model = hiem(single, 1, knobs)
+    record("HIEM, one env", 1, AUTHORS_REPLAY_RATIO, learn_rate(model, args.single_frames), knobs)
+    single.close()
+    del model
+
+    envs: dict[int, Any] = {}
+    best_n, best_fps = 0, 0.0
+    for n in args.n_envs:
+        envs[n] = make_vec_env("ObjectSearch-v0", n_envs=n, seed=0, env_kwargs=env_kwargs(args, pooled_resolution=10))
+        knobs = replay_ratio_kwargs(AUTHORS_REPLAY_RATIO, n, batch)
+        model = hiem(envs[n], n, knobs)
+        fps = learn_rate(model, args.frames)
+        record("HIEM, make_vec_env", n, AUTHORS_REPLAY_RATIO, fps, knobs)
+        if fps > best_fps:
+            best_n, best_fps = n, fps
+        del model
+    env = envs[best_n]
+    for n in list(envs):
+        if n != best_n:
+            envs.pop(n).close()
+    # one update cadence for every ratio (the one that gives 0.64 exactly): only the gradient steps change
+    cadence = replay_ratio_kwargs(AUTHORS_REPLAY_RATIO, best_n, batch)["train_freq"]
+    for ratio in args.ratios:
+        knobs = replay_ratio_kwargs(ratio, best_n, batch, train_freq=cadence)
+        assert abs(replay_ratio(batch, knobs["gradient_steps"], knobs["train_freq"], best_n) - ratio) < 1e-9
+        if ratio != AUTHORS_REPLAY_RATIO:
+            model = hiem(env, best_n, knobs)
+            record("HIEM, make_vec_env", best_n, ratio, learn_rate(model, args.frames), knobs)
+            del model
+        dqn = DQN(
+            "MultiInputPolicy", env, policy_kwargs=trunk_kwargs(hidden), buffer_size=args.buffer_size, **knobs, **common
+        )
+        record("DQN + HIEM trunk", best_n, ratio, learn_rate(dqn, args.frames), knobs)
+        del dqn
+    env.close()
+    results["train"] = rows
+
+    one = rows[0]["frames_per_s"]
+    print("\n| method | N | replay ratio | frames/s | x one-env HIEM | x DQN |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for row in rows:
+        same = [r for r in rows if r["replay_ratio"] == row["replay_ratio"] and r["n_envs"] == row["n_envs"]]
+        dqn_rows = [r for r in same if r["method"].startswith("DQN")]
+        vs_dqn = f"{row['frames_per_s'] / dqn_rows[0]['frames_per_s']:.2f}" if dqn_rows else ""
+        print(
+            f"| {row['method']} | {row['n_envs']} | {row['replay_ratio']:g} | {row['frames_per_s']:,.0f} | "
+            f"{row['frames_per_s'] / one:.1f} | {vs_dqn} |"
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=5000)
-    parser.add_argument("--train-freq", type=int, default=4)
+    parser.add_argument("--part", choices=("all", "env", "train"), default="all")
+    parser.add_argument("--scene", default="apartment")
+    parser.add_argument("--resolution", type=int, default=None, help="image side (default: the env's)")
+    parser.add_argument("--hidden", type=int, default=128)
     parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--learning-starts", type=int, default=500)
-    parser.add_argument("--scene", default="studio")
-    parser.add_argument("--resolution", type=int, default=64, help="NatureCNN (DQN) needs >= 36")
-    parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument(
+        "--buffer-size", type=int, default=10_000, help="replay transitions in all (the authors' 10,000)"
+    )
+    parser.add_argument("--learning-starts", type=int, default=1_000)
+    parser.add_argument("--frames", type=int, default=20_000, help="timed frames per vector-env run")
+    parser.add_argument("--single-frames", type=int, default=2_000, help="timed frames of the one-env run")
+    parser.add_argument("--n-envs", type=lambda s: [int(v) for v in s.split(",")], default=[16, 64, 256])
+    parser.add_argument("--ratios", type=lambda s: [float(v) for v in s.split(",")], default=[0.64, 1.0, 2.0])
+    parser.add_argument("--sync-envs", type=int, default=64, help="N of the step comparison")
+    parser.add_argument("--env-steps", type=int, default=2_000, help="vector steps of the native env")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--json", default=None, help="also write the results to this JSON file")
+    parser.add_argument("--_build", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args._build is not None:
+        _build_child(args._build, args.scene, args.resolution)
+        return
     th.set_num_threads(args.threads)
-    common = {
-        "learning_starts": args.learning_starts,
-        "train_freq": args.train_freq,
-        "batch_size": args.batch_size,
-        "buffer_size": 5_000,
-        "seed": 0,
+    results: dict[str, Any] = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+        "torch_threads": th.get_num_threads(),
+        "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
     }
-    hiem = HIEM("CnnPolicy", make_env(args), num_threads=0, **common)
-    dqn = DQN("MultiInputPolicy", make_env(args), **common)
-    hiem_sps = steps_per_second(hiem, args.steps)
-    dqn_sps = steps_per_second(dqn, args.steps)
-    print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"torch threads {th.get_num_threads()}"
-    )
-    print(
-        f"scene={args.scene} resolution={args.resolution} steps={args.steps} "
-        f"train_freq={args.train_freq} batch_size={args.batch_size}"
-    )
-    print(f"HIEM.learn: {hiem_sps:8.1f} steps/s")
-    print(f"DQN.learn:  {dqn_sps:8.1f} steps/s")
-    print(f"ratio HIEM/DQN: {hiem_sps / dqn_sps:.2f} (target >= 0.5)")
+    print(f"machine: {results['machine']}, torch threads {th.get_num_threads()}, load {os.getloadavg()[0]:.1f}")
+    if args.part in ("all", "env"):
+        env_part(args, results)
+    if args.part in ("all", "train"):
+        train_part(args, results)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
 
 
 if __name__ == "__main__":
