@@ -61,7 +61,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from hiem_envs.memory import check_memory
+from hiem_envs.memory import InsufficientMemoryError, check_memory
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
@@ -216,7 +216,10 @@ def load_hyperparams(path: Path, env_id: str, option: str = "--hyperparams") -> 
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise TrainError(f"{option}: {str(path)!r} is not valid YAML: {exc}") from None
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or " ".join(str(exc).split())
+        raise TrainError(f"{option}: {str(path)!r} is not valid YAML{where}: {problem}") from None
     if not isinstance(data, dict):
         raise TrainError(f"{option}: {str(path)!r} must map env ids to hyperparameters, got {type(data).__name__}")
     if env_id not in data:
@@ -279,9 +282,16 @@ class TrainConfig:
     num_threads: int = 1
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with one error line (the usage of this many options would bury it)."""
+
+    def error(self, message: str) -> Any:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``hiem-train``."""
-    p = argparse.ArgumentParser(prog="hiem-train", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="hiem-train", description=__doc__.split("\n\n")[0])
     # defaults are None so that --resume can tell what the command repeats from what it changes
     p.add_argument("--algo", choices=ALGOS, default=None, help="algorithm")
     p.add_argument("--env", default=None, help="env id (default ObjectSearch-v0)")
@@ -556,7 +566,10 @@ def make_train_env(config: TrainConfig, frame_stack: int) -> VecEnv:
     if _use_native(config):
         from hiem_sb3.common.vec_env import make_vec_env
 
-        return make_vec_env(config.env, n_envs=config.n_envs, seed=config.seed, env_kwargs=config.env_kwargs)
+        try:
+            return make_vec_env(config.env, n_envs=config.n_envs, seed=config.seed, env_kwargs=config.env_kwargs)
+        except InsufficientMemoryError as exc:
+            raise TrainError(f"--n-envs {config.n_envs}: {exc}") from exc
 
     def one() -> gym.Env:
         env = gym.make(config.env, **config.env_kwargs)
