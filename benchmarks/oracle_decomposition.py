@@ -39,11 +39,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import git_state
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
-from hiem_envs.scenes.catalogue import LABEL_IDS, SUBGOAL_LABEL_IDS
+from hiem_envs.scenes.catalogue import SUBGOAL_LABEL_IDS
 from hiem_sb3.common.evaluation import evaluate, make_episodes
 from hiem_sb3.common.oracles import DecomposedPolicy
-
-DOOR = LABEL_IDS["door_frame"]
+from hiem_sb3.common.subgoals import door_frame_subgoals
 
 
 def row(name: str, policy: Any, env: gym.Env, episodes: list[Any], epsilon: float) -> dict[str, Any]:
@@ -83,11 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     env = gym.make("ObjectSearch-v0", scene=args.scene, max_episode_steps=args.max_episode_steps)
     episodes = make_episodes(env, args.episodes, args.episodes_seed)
     base = np.asarray(env.unwrapped.label_thresholds).copy()  # type: ignore[attr-defined]
-    doors = base.copy()
-    doors[DOOR] = args.door_threshold
     spaces = {
         "objects": (tuple(SUBGOAL_LABEL_IDS), base),
-        f"objects + door frames (door reached at {args.door_threshold})": ((DOOR, *SUBGOAL_LABEL_IDS), doors),
+        f"objects + door frames (door reached at {args.door_threshold})": door_frame_subgoals(
+            base, door_threshold=args.door_threshold
+        ),
     }
     print(f"{args.scene}, {len(episodes)} fixed episodes (seed {args.episodes_seed}), commit {git_state()}")
     rows = []

@@ -11,7 +11,7 @@ from hiem_sb3 import HIEM
 from hiem_sb3.common.baselines import RandomPolicy
 from hiem_sb3.common.evaluation import evaluate, make_episodes
 from hiem_sb3.common.oracles import DecomposedPolicy, SubgoalMaps
-from hiem_sb3.common.subgoals import default_subgoal_label_ids
+from hiem_sb3.common.subgoals import DOOR_FRAME_LABEL_ID, default_subgoal_label_ids, door_frame_subgoals
 
 N_LABELS = 41
 
@@ -124,3 +124,18 @@ def test_bad_arguments(studio_env: Any) -> None:
         DecomposedPolicy(studio_env, low="proxy")
     with pytest.raises(ValueError, match="max_option_steps"):
         DecomposedPolicy(studio_env, max_option_steps=0)
+
+
+def test_door_frame_subgoals() -> None:
+    from hiem_envs.scenes.catalogue import LABELS
+
+    assert LABELS[DOOR_FRAME_LABEL_ID] == "door_frame"
+    thresholds = np.full(N_LABELS, 0.05, dtype=np.float32)
+    ids, out = door_frame_subgoals(thresholds, door_threshold=0.3)
+    assert ids[0] == DOOR_FRAME_LABEL_ID and set(ids[1:]) == set(default_subgoal_label_ids(N_LABELS))
+    assert out[DOOR_FRAME_LABEL_ID] == pytest.approx(0.3) and thresholds[DOOR_FRAME_LABEL_ID] == pytest.approx(0.05)
+    assert np.all(np.delete(out, DOOR_FRAME_LABEL_ID) == 0.05)
+    with pytest.raises(ValueError, match="door_threshold"):
+        door_frame_subgoals(thresholds, door_threshold=0.0)
+    with pytest.raises(ValueError, match="one share per label"):
+        door_frame_subgoals(np.float32(0.05))

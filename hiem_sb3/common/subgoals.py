@@ -37,6 +37,42 @@ def default_subgoal_label_ids(n_labels: int) -> tuple[int, ...]:
     return tuple(range(N_STRUCTURAL_LABELS, n_labels))
 
 
+#: Label id of the door frames: structural, so a sub-goal only where asked (:func:`door_frame_subgoals`).
+DOOR_FRAME_LABEL_ID = 4
+#: Share of the image at which a door frame counts as reached: met only in or right at a doorway
+#: (in the doorway a post fills the view), where the env's 0.05 is met a metre in front of it.
+DOOR_FRAME_THRESHOLD = 0.25
+
+
+def door_frame_subgoals(
+    thresholds: np.ndarray,
+    subgoal_label_ids: Sequence[int] | None = None,
+    door_threshold: float = DOOR_FRAME_THRESHOLD,
+) -> tuple[tuple[int, ...], np.ndarray]:
+    """A sub-goal space with door frames added: leaving a room becomes a sub-goal (issue 11).
+
+    The decomposed oracles (``benchmarks/oracle_decomposition.py``) measured it on the apartment:
+    oracle high over oracle low, SR / SPL 0.97 / 0.49 with the objects alone, 1.00 / 0.64 with
+    door frames reached at a share of 0.25. Use it as
+    ``HIEM(..., policy_kwargs={"subgoal_label_ids": ids}, intrinsic_threshold=thresholds)``.
+
+    :param thresholds: per-label intrinsic thresholds ``(n_labels,)``, e.g. the env's
+        ``label_thresholds`` or ``hiem_envs.envs.object_search.auto_thresholds(env.label_best_shares)``
+    :param subgoal_label_ids: the object sub-goals (default: the catalogue's)
+    :param door_threshold: share of the image at which a door frame counts as reached
+    :return: the sub-goal label ids (door frames first) and the thresholds with the door frames'
+    """
+    per_label = np.asarray(thresholds, dtype=np.float32)
+    if per_label.ndim != 1 or per_label.shape[0] <= DOOR_FRAME_LABEL_ID:
+        raise ValueError(f"thresholds must be one share per label id, got shape {per_label.shape}")
+    if not 0.0 < door_threshold <= 1.0:
+        raise ValueError(f"door_threshold must be a share in (0, 1], got {door_threshold}")
+    ids = tuple(default_subgoal_label_ids(per_label.shape[0]) if subgoal_label_ids is None else subgoal_label_ids)
+    out = per_label.copy()
+    out[DOOR_FRAME_LABEL_ID] = door_threshold
+    return (DOOR_FRAME_LABEL_ID, *(int(i) for i in ids if i != DOOR_FRAME_LABEL_ID)), out
+
+
 def subgoal_lookup(subgoal_label_ids: Sequence[int], n_labels: int) -> np.ndarray:
     """Map label id -> sub-goal index (``-1`` for labels that are not sub-goals).
 
