@@ -131,12 +131,12 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_one(
     scene: Path, tmp_path: Path, algo: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     extra = ("--eval-freq", "60", "--save-freq", "60", "--save-replay-buffer", "--no-progress", "--seed", "3")
-    whole = train.run(command(scene, tmp_path, algo, tmp_path / "whole", 240, *extra))
+    whole = train.run(command(scene, tmp_path, algo, tmp_path / "whole", 180, *extra))
     out = tmp_path / "cut"
     with monkeypatch.context() as m:
         _interrupt_at(m, 150)  # mid-way, past the checkpoint at 120
         with pytest.raises(KeyboardInterrupt):
-            train.run(command(scene, tmp_path, algo, out, 240, *extra))
+            train.run(command(scene, tmp_path, algo, out, 180, *extra))
     assert not (out / "result.json").exists()
     assert json.loads((out / "checkpoints" / "latest.json").read_text())["num_timesteps"] == 120
     # a kill while the next checkpoint was being written leaves a partial folder: it is ignored

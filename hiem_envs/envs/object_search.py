@@ -107,7 +107,7 @@ class ObjectSearchEnv(gym.Env[ObsType, np.int64]):
     :param scene: ``"apartment"`` (default), ``"studio"``, ``"house"``, an int seed, a path to a scene JSON
         file or a ``SceneSpec``
     :param targets: labels that episodes may search for (default: the scene's targets)
-    :param resolution: width and height of the images in pixels
+    :param resolution: width and height of the images in pixels (40: SB3's NatureCNN needs at least 36)
     :param fov: field of view in degrees
     :param camera_height: camera height in metres
     :param max_depth: depth is clipped to this many metres
