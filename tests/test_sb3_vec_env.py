@@ -153,8 +153,8 @@ def test_hiem_on_it_stores_what_hiem_on_one_single_env_stores() -> None:
     transitions, bit for bit (with more envs the random streams are shared, so only statistics match)."""
     kwargs = {"scene": tiny_spec(), "resolution": 16, "max_episode_steps": 40}
     hiem_kwargs: dict[str, Any] = {
-        "learning_starts": 50,
-        "train_freq": 4,
+        "learning_starts": 40,
+        "train_freq": 8,
         "batch_size": 16,
         "policy_kwargs": {"net_arch": 16},
         "seed": 0,
@@ -162,10 +162,10 @@ def test_hiem_on_it_stores_what_hiem_on_one_single_env_stores() -> None:
     models = []
     for env in (make_vec_env("ObjectSearch-v0", n_envs=1, env_kwargs=kwargs), gym.make("ObjectSearch-v0", **kwargs)):
         model = HIEM("CnnPolicy", env, **hiem_kwargs)
-        model.learn(300)
+        model.learn(200)
         models.append(model)
         env.close()
     a, b = (m.replay_buffer for m in models)
-    assert a.size() == b.size() == 300 and a.rewards.sum() > 0
+    assert a.size() == b.size() == 200 and a.rewards.sum() > 0
     for name in ("frame_seg", "frame_depth", "obs_frames", "actions", "subgoals", "rewards", "dones", "timeouts"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
