@@ -51,9 +51,9 @@ def door_frame_subgoals(
 ) -> tuple[tuple[int, ...], np.ndarray]:
     """A sub-goal space with door frames added: leaving a room becomes a sub-goal (issue 11).
 
-    The decomposed oracles (``benchmarks/oracle_decomposition.py``) measured it on the apartment:
-    oracle high over oracle low, SR / SPL 0.97 / 0.49 with the objects alone, 1.00 / 0.64 with
-    door frames reached at a share of 0.25. Use it as
+    The decomposed oracles (``benchmarks/oracle_decomposition.py``) measured it on the apartment's
+    100 fixed episodes: the planning, switching oracle high over the oracle low scores SR / SPL
+    0.99 / 0.54 with the objects alone and 1.00 / 0.66 with door frames reached at a share of 0.25. Use it as
     ``HIEM(..., policy_kwargs={"subgoal_label_ids": ids}, intrinsic_threshold=thresholds)``.
 
     :param thresholds: per-label intrinsic thresholds ``(n_labels,)``, e.g. the env's
