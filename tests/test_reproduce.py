@@ -1,4 +1,5 @@
-"""The Table I reproduction (``hiem-reproduce``) end to end in its ``--quick`` mode, and resuming."""
+"""The Table I reproduction (``hiem-reproduce``): budgets, the staged pipeline end to end in its
+``--quick`` mode, seeds, resuming, and the batched evaluation and frame stack it trains on."""
 
 from __future__ import annotations
 
@@ -6,13 +7,18 @@ import json
 from pathlib import Path
 
 import cv2
+import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 
 from hiem_sb3 import reproduce
-from hiem_sb3.reproduce import FIGURE_METHODS, FULL, QUICK
+from hiem_sb3.reproduce import FIGURE_METHODS, FULL, HDQN_PARTS, LAPTOP, PAPER, QUICK
 
 pytest.importorskip("hiem_envs")
+
+LEARNED = ["a2c", "dqn", "oc", "proxy", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem", "hiem-perception"]
+HIEM_FAMILY = ["hiem-proxy", "hiem-low", "hiem-term", "hiem", "hiem-perception"]
 
 
 @pytest.fixture(scope="module")
@@ -28,60 +34,157 @@ def check_png(path: Path) -> None:
     assert float(img.std()) > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 5  # not a blank picture
 
 
-def test_settings_in_one_place() -> None:
-    assert list(FULL.methods) == [
-        "oracle", "random", "a2c", "dqn", "oc", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem",
+def load(path: Path) -> object:
+    from hiem_sb3 import HIEM
+
+    return HIEM.load(path, device="cpu")
+
+
+def test_budgets_and_stages() -> None:
+    assert FULL is LAPTOP and QUICK.budget == "quick" and PAPER.budget == "paper"
+    assert list(LAPTOP.methods) == [
+        "oracle", "random", "a2c", "dqn", "oc", "proxy", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem",
         "hiem-perception",
     ]  # fmt: skip
-    assert FULL.scene == "apartment" and FULL.n_eval_episodes == 100 and FULL.max_episode_steps == 500
-    learned = [m.timesteps for m in FULL.methods.values() if m.kind not in ("oracle", "random")]
-    assert len(learned) == 9 and all(t > 0 for t in learned)
-    assert [k for k, m in FULL.methods.items() if m.perception] == ["hiem-perception"]
+    assert LAPTOP.scene == "apartment" and LAPTOP.n_eval_episodes == 100 and LAPTOP.max_episode_steps == 500
+    assert LAPTOP.seeds == PAPER.seeds == (0, 1, 2) and QUICK.seeds == (0,)
+    assert LAPTOP.eval_epsilon == 0.1 and LAPTOP.replay_ratio == 0.64
+    for settings in (QUICK, LAPTOP, PAPER):
+        m = settings.methods
+        assert [k for k, s in m.items() if s.timesteps] == LEARNED
+        assert not m["proxy"].row and all(s.row for k, s in m.items() if k != "proxy")
+        assert m["proxy"].kwargs == {"variant": "h-dqn", "high_exploration_rate": 1.0} and m["proxy"].init_from is None
+        assert (m["h-dqn"].init_from, m["h-dqn"].init_parts, m["h-dqn"].freeze) == ("proxy", ("proxy",), ())
+        for key in HIEM_FAMILY:
+            assert (m[key].init_from, m[key].init_parts, m[key].freeze) == ("h-dqn", HDQN_PARTS, ("proxy",))
+        assert [k for k, s in m.items() if s.perception] == ["hiem-perception"]
+    assert "high.term_head" not in HDQN_PARTS and "low" not in HDQN_PARTS
+    # laptop: frames; the stages in the authors' proportions 1 : 2 : 3, every other learned row as HIEM
+    lap = LAPTOP.methods
+    assert all(s.episodes == 0 for s in lap.values())
+    assert 3 * lap["proxy"].timesteps == lap["hiem"].timesteps
+    assert 3 * lap["h-dqn"].timesteps == 2 * lap["hiem"].timesteps
+    assert {lap[k].timesteps for k in LEARNED if k not in ("proxy", "h-dqn")} == {lap["hiem"].timesteps}
+    # paper: the authors' episode counts, frames only a cap
+    pap = PAPER.methods
+    assert (pap["proxy"].episodes, pap["h-dqn"].episodes, pap["hiem"].episodes) == (100_000, 200_000, 300_000)
+    assert {pap[k].episodes for k in LEARNED if k not in ("proxy", "h-dqn")} == {300_000}
+    assert all(pap[k].timesteps >= 500 * pap[k].episodes for k in LEARNED)
     assert all(m.timesteps <= 2_000 for m in QUICK.methods.values())
 
 
-def test_quick_every_row_trains_evaluates_and_lands_in_the_table(quick_run: tuple[Path, dict]) -> None:
+def test_quick_runs_the_staged_pipeline_and_every_row_lands_in_the_table(quick_run: tuple[Path, dict]) -> None:
     out, summary = quick_run
     table = (out / "table.md").read_text()
-    results = json.loads((out / "results.json").read_text())
-    assert set(results["results"]) == set(QUICK.methods)
+    results = json.loads((out / "results.json").read_text())["results"]
+    assert set(results) == set(QUICK.methods)
     for key, spec in QUICK.methods.items():
-        assert f"| {spec.label} |" in table
-        row = results["results"][key]
-        assert row["metrics"]["n_episodes"] == QUICK.n_eval_episodes
-        assert 0.0 <= row["metrics"]["spl"] <= row["metrics"]["success_rate"] <= 1.0
-        if spec.timesteps:  # trained: checkpoint and learning curve
-            assert (out / "methods" / key / "model.zip").exists()
-            assert row["curve"] and row["curve"][-1]["timesteps"] <= spec.timesteps
-            assert row["train_wall_s"] > 0
+        assert (f"| {spec.label} | 1 |" in table) == spec.row  # Table I: rows only, with their seed count
+        assert f"| {spec.label} |" in table  # the second table lists the stages too
+        row = results[key]
+        assert row["seeds"] == [0] and set(row["per_seed"]) == {"0"}
+        per_seed = json.loads((out / "methods" / key / "seed0" / "result.json").read_text())
+        assert per_seed["seed"] == 0 and per_seed["metrics"]["spl"] == row["metrics"]["spl"]
+        assert row["metrics"]["success_rate_std"] == 0.0  # one seed
+        assert set(row["protocols"]) == {"authors", "greedy", "epsilon_0.05"}
+        for metrics in row["protocols"].values():
+            assert 0.0 <= metrics["spl"] <= metrics["success_rate"] <= 1.0
+        assert per_seed["metrics"]["n_episodes"] == QUICK.n_eval_episodes
+        if spec.timesteps:  # trained: checkpoint and learning curve against frames and wall time
+            assert (out / "methods" / key / "seed0" / "model.zip").exists()
+            # SB3 collects whole rollouts (train_freq steps of every env), so a run can pass its budget by one
+            assert per_seed["timesteps"] >= spec.timesteps and row["curve"]
+            assert row["curve"][-1]["timesteps"] <= per_seed["timesteps"]
+            assert all(c["wall_s"] > 0 and c["episodes"] >= 0 for c in row["curve"])
+            assert per_seed["train_wall_s"] > 0 and per_seed["train_episodes"] > 0
         assert row["perception"] == ("predicted" if spec.perception else "ground truth")
-    oracle = results["results"]["oracle"]["metrics"]
+    for key in ["proxy", "h-dqn", *HIEM_FAMILY]:  # HIEM's option statistics, per stage
+        assert results[key]["hierarchy"]["option_length_mean"] >= 1.0
+    oracle = results["oracle"]["metrics"]
     assert oracle["success_rate"] == 1.0 and oracle["spl"] == 1.0
     assert len(json.loads((out / "episodes.json").read_text())["episodes"]) == QUICK.n_eval_episodes
     for key in FIGURE_METHODS:  # Fig. 3: same start for all; HIEM-family with sub-goals per pose
-        traj = results["results"][key]["trajectory"]
-        assert traj["poses"][0] == results["results"]["dqn"]["trajectory"]["poses"][0]
+        traj = results[key]["trajectory"]
+        assert traj["poses"][0] == results["dqn"]["trajectory"]["poses"][0]
         if key != "dqn":
             assert len(traj["subgoals"]) == len(traj["poses"])
     check_png(out / "learning_curves.png")
     check_png(out / "trajectories.png")
-    assert summary["settings"]["scene"] == QUICK.scene
+    assert summary["settings"]["scene"] == QUICK.scene and summary["protocols"]["authors"]["epsilon"] == 0.1
 
 
-def test_resume_skips_finished_methods(quick_run: tuple[Path, dict], capsys: pytest.CaptureFixture[str]) -> None:
+def test_stages_share_checkpoints(quick_run: tuple[Path, dict]) -> None:
     out, _ = quick_run
-    done = out / "methods" / "dqn" / "result.json"
+    seed0 = out / "methods"
+    proxy, hdqn = load(seed0 / "proxy" / "seed0" / "model.zip"), load(seed0 / "h-dqn" / "seed0" / "model.zip")
+    hdqn_run = json.loads((seed0 / "h-dqn" / "seed0" / "result.json").read_text())
+    # h-DQN started from the proxy stage's saved proxy, and trained it on
+    started = hdqn_run["init"]["start"]["proxy"]
+    assert started == hdqn_run["init"]["source"]["proxy"] == reproduce.part_fingerprint(proxy, "proxy")
+    assert reproduce.part_fingerprint(hdqn, "proxy") != started
+    assert hdqn.frozen_parts == ()  # type: ignore[attr-defined]
+    for key in HIEM_FAMILY:
+        run = json.loads((seed0 / key / "seed0" / "result.json").read_text())
+        assert run["init"]["from"] == "h-dqn" and run["init"]["frozen"] == ["proxy"]
+        for part in HDQN_PARTS:  # every copied part started as the saved h-DQN's
+            assert run["init"]["start"][part] == run["init"]["source"][part] == reproduce.part_fingerprint(hdqn, part)
+        model = load(seed0 / key / "seed0" / "model.zip")
+        assert tuple(model.frozen_parts) == ("proxy",)  # type: ignore[attr-defined]
+        # the frozen proxy is still the h-DQN's after training
+        for name, tensor in hdqn.policy.proxy.state_dict().items():  # type: ignore[attr-defined]
+            assert th.equal(tensor, model.policy.proxy.state_dict()[name]), (key, name)  # type: ignore[attr-defined]
+
+
+def test_a_second_seed_adds_up_to_mean_and_std(quick_run: tuple[Path, dict]) -> None:
+    out, _ = quick_run
+    summary = reproduce.run(["--quick", "--out", str(out), "--methods", "dqn", "--seeds", "0,1"])
+    dqn = summary["results"]["dqn"]
+    assert dqn["seeds"] == [0, 1] and set(dqn["per_seed"]) == {"0", "1"}
+    assert (out / "methods" / "dqn" / "seed1" / "model.zip").exists()
+    spl = [dqn["per_seed"][s]["metrics"]["spl"] for s in ("0", "1")]
+    assert dqn["metrics"]["spl"] == pytest.approx(np.mean(spl))
+    assert dqn["metrics"]["spl_std"] == pytest.approx(np.std(spl))
+    assert "| DQN | 2 |" in (out / "table.md").read_text()
+    assert summary["results"]["hiem"]["seeds"] == [0]  # rows of one seed stay as they were
+
+
+def test_table_gives_mean_plus_minus_std() -> None:
+    def run(seed: int, sr: float, spl: float) -> dict:
+        metrics = {"success_rate": sr, "avg_steps": 10.0, "avg_min_steps": 5.0, "spl": spl}
+        metrics["avg_discounted_return"] = 0.5
+        return {
+            "key": "hiem", "label": "HIEM", "kind": "hiem", "row": True, "perception": "ground truth", "seed": seed,
+            "timesteps": 100, "train_episodes": 4, "train_wall_s": 1.0, "eval_wall_s": 1.0, "episodes": [],
+            "protocols": {"authors": metrics, "greedy": metrics}, "curve": [], "hierarchy": {},
+        }  # fmt: skip
+
+    row = reproduce.summarize_row([run(0, 0.4, 0.2), run(1, 0.6, 0.4)])
+    assert row["metrics"]["success_rate"] == pytest.approx(0.5)
+    assert row["metrics"]["success_rate_std"] == pytest.approx(0.1)
+    table = reproduce.make_table([row])
+    assert "| HIEM | 2 | 0.50 ± 0.10 | 10.00 / 5.00 | 0.30 ± 0.10 | 0.50 |" in table
+
+
+def test_resume_skips_finished_runs(quick_run: tuple[Path, dict], capsys: pytest.CaptureFixture[str]) -> None:
+    out, _ = quick_run
+    done = out / "methods" / "dqn" / "seed0" / "result.json"
     before = done.stat().st_mtime_ns
-    redo = out / "methods" / "random"
+    redo = out / "methods" / "random" / "seed0"
     for f in redo.iterdir():
         f.unlink()
     redo.rmdir()
     summary = reproduce.run(["--quick", "--out", str(out), "--methods", "dqn,random"])
     printed = capsys.readouterr().out
-    assert "DQN: result exists" in printed and "Random: evaluating" in printed
+    assert "DQN, seed 0: result exists" in printed and "Random: evaluating" in printed
     assert done.stat().st_mtime_ns == before
     assert (redo / "result.json").exists()
     assert set(summary["results"]) == set(QUICK.methods)  # the table still covers every saved row
+
+
+def test_a_row_brings_its_stages_and_waits_for_them() -> None:
+    assert reproduce.with_stages(["hiem"], LAPTOP) == ["proxy", "h-dqn", "hiem"]
+    assert reproduce.with_stages(["dqn", "h-dqn"], LAPTOP) == ["dqn", "proxy", "h-dqn"]
+    assert reproduce.run_seeds(LAPTOP, "random") == (0,) and reproduce.run_seeds(LAPTOP, "hiem") == (0, 1, 2)
 
 
 def test_parallel_jobs_and_runs_of_different_methods_add_up(tmp_path: Path) -> None:
@@ -93,34 +196,90 @@ def test_parallel_jobs_and_runs_of_different_methods_add_up(tmp_path: Path) -> N
     assert summary["results"]["oracle"]["metrics"]["spl"] == 1.0
 
 
-def test_unknown_method_is_refused(tmp_path: Path) -> None:
+def test_batched_evaluation_matches_evaluate(quick_run: tuple[Path, dict]) -> None:
+    from stable_baselines3 import DQN
+
+    from hiem_sb3 import evaluate
+
+    out, _ = quick_run
+    episodes = reproduce.load_episodes(out / "episodes.json")
+    for key, model in (
+        ("dqn", DQN.load(out / "methods" / "dqn" / "seed0" / "model.zip", device="cpu")),
+        ("hiem", load(out / "methods" / "hiem" / "seed0" / "model.zip")),
+    ):
+        spec = QUICK.methods[key]
+        single = reproduce.make_env(QUICK, spec.kind)
+        venv = reproduce.make_vec(QUICK, spec, 4, seed=0)  # 6 episodes: two chunks, the second padded
+        with reproduce.evaluation_alpha(model):  # alpha 0, as evaluate_batch evaluates
+            one = evaluate(model, single, episodes=episodes, deterministic=True)  # type: ignore[arg-type]
+        batch = reproduce.evaluate_batch(model, venv, episodes, True, None)
+        assert batch["episodes"] == one["episodes"], key
+        single.close()
+        venv.close()
+
+
+def test_vec_history_stacks_as_wrap_history() -> None:
+    from hiem_sb3 import make_vec_env, wrap_history
+
+    kwargs = {"scene": "studio", "resolution": 32, "max_episode_steps": 7}
+    venv = reproduce.VecHistory(make_vec_env("ObjectSearch-v0", n_envs=1, seed=3, env_kwargs=kwargs))
+    env = wrap_history(gym.make("ObjectSearch-v0", **kwargs))
+    assert venv.observation_space == env.observation_space
+    obs, _ = env.reset(seed=3)
+    vobs = venv.reset()
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(20):  # crosses episode ends (7 steps each)
+        assert all(np.array_equal(vobs[k][0], obs[k]) for k in obs)
+        action = int(rng.integers(env.action_space.n))  # type: ignore[attr-defined]
+        obs, _, terminated, truncated, _ = env.step(action)
+        vobs, _, dones, infos = venv.step(np.array([action]))
+        if terminated or truncated:
+            ends += 1
+            assert dones[0]
+            last = infos[0]["terminal_observation"]
+            assert all(np.array_equal(last[k], obs[k]) for k in obs)  # the ended episode's stack
+            obs, _ = env.reset()
+    assert ends >= 2
+    venv.close()
+    env.close()
+
+
+def test_bad_command_lines_are_refused(tmp_path: Path, quick_run: tuple[Path, dict]) -> None:
     with pytest.raises(SystemExit, match="unknown methods"):
         reproduce.run(["--quick", "--out", str(tmp_path), "--methods", "dqn,ppo"])
-
-
-def test_other_settings_are_refused(quick_run: tuple[Path, dict]) -> None:
+    with pytest.raises(SystemExit, match="contradicts"):
+        reproduce.run(["--quick", "--budget", "paper", "--out", str(tmp_path)])
+    for seeds in ("", "a,b", "1,1", "-1"):
+        with pytest.raises(SystemExit, match="--seeds"):
+            reproduce.run(["--quick", "--seeds", seeds, "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="not both"):
+        reproduce.run(["--quick", "--seeds", "0", "--seed", "1", "--out", str(tmp_path)])
     out, _ = quick_run
     with pytest.raises(SystemExit, match="other settings"):
-        reproduce.run(["--quick", "--out", str(out), "--seed", "7", "--methods", "random"])
+        reproduce.run(["--quick", "--out", str(out), "--episodes", "5", "--methods", "random"])
+    with pytest.raises(SystemExit, match="other settings"):
+        reproduce.run(["--budget", "laptop", "--out", str(out), "--methods", "random"])
 
 
 def test_settings_conflicts_only_count_saved_rows(tmp_path: Path) -> None:
-    base = {"seed": 0, "methods": {"dqn": {"timesteps": 10}, "hiem": {"timesteps": 10}}}
+    base = {"seeds": [0], "n_envs": 4, "methods": {"dqn": {"timesteps": 10}, "hiem": {"timesteps": 10}}}
     assert reproduce.settings_conflicts(base, base, tmp_path) == []
-    assert reproduce.settings_conflicts(base, {**base, "seed": 1}, tmp_path) == ["seed"]
+    assert reproduce.settings_conflicts(base, {**base, "n_envs": 8}, tmp_path) == ["n_envs"]
+    assert reproduce.settings_conflicts(base, {**base, "seeds": [1, 2]}, tmp_path) == []  # seeds add up
     added = {**base, "methods": {**base["methods"], "hiem-dc": {"timesteps": 10}}}
     assert reproduce.settings_conflicts(base, added, tmp_path) == []  # a new row joins the table
     changed = {**base, "methods": {**base["methods"], "hiem": {"timesteps": 20}}}
     assert reproduce.settings_conflicts(base, changed, tmp_path) == []  # not trained yet: nothing to mix
-    (tmp_path / "methods" / "hiem").mkdir(parents=True)
-    (tmp_path / "methods" / "hiem" / "result.json").write_text("{}")
+    (tmp_path / "methods" / "hiem" / "seed2").mkdir(parents=True)
+    (tmp_path / "methods" / "hiem" / "seed2" / "result.json").write_text("{}")
     assert reproduce.settings_conflicts(base, changed, tmp_path) == ["methods.hiem"]
 
 
 def test_a_setting_added_since_a_folder_was_written_counts_as_its_default(tmp_path: Path) -> None:
     # folders written before Settings.resolution existed were 32 px runs: they still resume
-    current = {"seed": 0, "resolution": 32, "methods": {}}
-    older = {"seed": 0, "methods": {}}
+    current = {"seeds": [0], "resolution": 32, "methods": {}}
+    older = {"seeds": [0], "methods": {}}
     assert reproduce.settings_conflicts(older, current, tmp_path) == []
     assert reproduce.settings_conflicts(older, {**current, "resolution": 40}, tmp_path) == ["resolution"]
     assert FULL.resolution == QUICK.resolution == 32  # the packaged perception model's
