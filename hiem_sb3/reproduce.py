@@ -181,7 +181,7 @@ class Settings:
     episodes_seed: int = 2021
     n_eval_episodes: int = 100
     n_curve_episodes: int = 50
-    eval_freq: int = 50_000
+    eval_freq: int = 90_000
     eval_epsilon: float = 0.1
     max_episode_steps: int = 500
     n_envs: int = 64
@@ -267,11 +267,16 @@ def _rows(frames: int, episodes: int = 0) -> dict[str, MethodSpec]:
 
 
 #: The laptop budget: the whole table (every row, 3 seeds) in about 2 hours on 2 cores with
-#: ``--jobs 2``. The HIEM stage and every other learned row get 450,000 frames (about 1,100
-#: episodes of ~400 frames at the start of training), h-DQN 300,000 and the proxy 150,000:
-#: 26 x 450k = 11.7M frames over 3 seeds. At the measured ~1.7k frames/s of one process (64
-#: envs, replay ratio 0.64) and two processes at once, that is ~1 h 55 min of training, plus
-#: ~10 minutes of evaluation (see the report's measurement in the README).
+#: ``--jobs 2``. The HIEM stage and every other learned row get 450,000 frames, h-DQN 300,000
+#: and the proxy stage 150,000: 26 x 450k = 11.7M frames over 3 seeds. An apartment episode
+#: lasts ~400 frames while SR is low (500 on a failure), so that is ~1,100 episodes per row
+#: (h-DQN ~750, proxy ~375), and alpha and epsilon decay over 500 episodes after 100 at alpha 1.
+#: The estimate rests on frames per CPU second of one process (64 envs, replay ratio 0.64, one
+#: torch thread; measured on the shared 2-core VM): HIEM ~1,650 (issue 10's benchmark: 1.7k),
+#: DQN with its 4-frame history ~900, A2C (64 envs, 4-frame history) ~500. Training is then
+#: ~9,800 core-seconds, the evaluations (3 protocols x 100 episodes, ~60 s a run, and 5 curve
+#: points of 50 episodes) ~3,100 and the env builds ~300: ~13,200 core-seconds, ~1 h 50 min on
+#: two cores, about 2 h with the predicted-perception row's extra work and the last run's idle core.
 LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 
 #: The paper's budget: the authors' episode counts (proxy 100k, h-DQN 200k, HIEM 300k episodes;
@@ -1082,10 +1087,11 @@ def _fmt(value: Any, digits: int = 2) -> str:
 
 
 def _mean_std(values: Sequence[Any]) -> tuple[float | None, float | None]:
+    """Mean and (population) std of the known values; std None for fewer than two."""
     known = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
     if not known:
         return None, None
-    return float(np.mean(known)), float(np.std(known))
+    return float(np.mean(known)), (float(np.std(known)) if len(known) > 1 else None)
 
 
 def _mean_curve(curves: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any]]:
@@ -1140,7 +1146,7 @@ def _pm(stats: dict[str, Any], metric: str, digits: int = 2) -> str:
     mean, std = stats.get(metric), stats.get(f"{metric}_std")
     if mean is None:
         return "-"
-    return _fmt(mean, digits) if not std else f"{_fmt(mean, digits)} ± {_fmt(std, digits)}"
+    return _fmt(mean, digits) if std is None else f"{_fmt(mean, digits)} ± {_fmt(std, digits)}"
 
 
 def make_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -1223,7 +1229,7 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path) -> None:
     learned = [r for r in results if r["curve"]]
     label_width = max([cv2.getTextSize(r["label"], font, 0.5, 1)[0][0] for r in learned] + [100])
     panel_w, height, left, top, bottom = 560, 520, 70, 50, 60
-    width = 2 * (left + panel_w) + 40 + label_width + 30
+    width = 2 * (left + panel_w) + 40 + 33 + label_width + 20  # the legend right of the panels
     img = np.full((height, width, 3), 255, dtype=np.uint8)
     # the SPL axis ends at the next 0.1 above the best point (SPL 1 would squash low curves flat)
     best = max([c["spl"] or 0.0 for r in learned for c in r["curve"]] + [0])

@@ -85,7 +85,7 @@ def test_quick_runs_the_staged_pipeline_and_every_row_lands_in_the_table(quick_r
         assert row["seeds"] == [0] and set(row["per_seed"]) == {"0"}
         per_seed = json.loads((out / "methods" / key / "seed0" / "result.json").read_text())
         assert per_seed["seed"] == 0 and per_seed["metrics"]["spl"] == row["metrics"]["spl"]
-        assert row["metrics"]["success_rate_std"] == 0.0  # one seed
+        assert row["metrics"]["success_rate_std"] is None  # one seed: no spread
         assert set(row["protocols"]) == {"authors", "greedy", "epsilon_0.05"}
         for metrics in row["protocols"].values():
             assert 0.0 <= metrics["spl"] <= metrics["success_rate"] <= 1.0
@@ -162,7 +162,7 @@ def test_table_gives_mean_plus_minus_std() -> None:
     assert row["metrics"]["success_rate"] == pytest.approx(0.5)
     assert row["metrics"]["success_rate_std"] == pytest.approx(0.1)
     table = reproduce.make_table([row])
-    assert "| HIEM | 2 | 0.50 ± 0.10 | 10.00 / 5.00 | 0.30 ± 0.10 | 0.50 |" in table
+    assert "| HIEM | 2 | 0.50 ± 0.10 | 10.00 / 5.00 | 0.30 ± 0.10 | 0.50 ± 0.00 |" in table
 
 
 def test_resume_skips_finished_runs(quick_run: tuple[Path, dict], capsys: pytest.CaptureFixture[str]) -> None:
