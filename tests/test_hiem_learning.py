@@ -68,6 +68,13 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
         "CnnPolicy",
         studio(),
         variant="hiem-low",  # the proxy acts all the time
+        # the earlier option ends and proxy exploration (issue 11): with the authors' defaults
+        # (options end on 4-frame invalidity, the proxy terminal only on reach, epsilon 0.1 for the
+        # proxy) the proxy approached in 0.49 of the starts after 10k steps against random's 0.47
+        option_end="lost",
+        proxy_terminal="reached_or_lost",
+        high_exploration_rate=None,
+        proxy_exploration_rate=None,
         learning_starts=500,
         train_freq=2,
         batch_size=64,

@@ -33,6 +33,14 @@ from hiem_sb3.hiem.policies import (
 )
 
 TERMINATION_VALUES = ("greedy", "behaviour")
+#: option_end choices: not valid in the last 4 frames (the authors'), not in the current frame (ours before)
+OPTION_ENDS = ("invalid", "lost")
+#: proxy_terminal choices: reached only (the authors'), reached or lost (ours before)
+PROXY_TERMINALS = ("reached", "reached_or_lost")
+#: termination_update choices: the head only, loss at s (the authors'), the whole net at s' (ours before)
+TERMINATION_UPDATES = ("head", "trunk")
+#: beta_next_from choices: the target network (the authors'), the online network (ours before)
+BETA_SOURCES = ("target", "online")
 
 
 def _as_threshold(value: Any) -> float | np.ndarray:
@@ -112,6 +120,35 @@ def high_level_target(
     return rewards + gamma * (1.0 - dones) * u, u
 
 
+def head_termination_loss(
+    beta: th.Tensor,
+    q: th.Tensor,
+    subgoals: th.Tensor,
+    valid: th.Tensor,
+    weights: th.Tensor,
+    margin: float,
+) -> th.Tensor:
+    """The authors' termination loss, taken at s with the sub-goals valid at s.
+
+    With f = Q_h(s, sg) - max over valid sg' of Q_h(s, sg') + xi (no gradient): beta * f where
+    f >= 0 (continuing is worth it: push beta down), else (1 - beta) * (-f) (push beta up),
+    averaged over the rows with weight 1.
+
+    :param beta: termination probabilities at s with gradient, ``(B, G)``
+    :param q: online Q_h(s, .), ``(B, G)`` (detached here)
+    :param subgoals: running sub-goal, ``(B,)``
+    :param valid: valid sub-goals in s, ``(B, G)``
+    :param weights: 1 for the rows that count
+    :param margin: xi
+    """
+    sg = subgoals.long().unsqueeze(1)
+    q = q.detach()
+    f = q.gather(1, sg).squeeze(1) - masked_max(q, valid) + margin
+    b = beta.gather(1, sg).squeeze(1)
+    loss = th.where(f >= 0, b * f, (1.0 - b) * (-f))
+    return (loss * weights).sum() / weights.sum().clamp(min=1.0)
+
+
 def termination_loss(
     beta_next: th.Tensor,
     q_next: th.Tensor,
@@ -157,6 +194,40 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     The low level acts with the proxy Q_l^i (trained on intrinsic reward) with probability
     alpha and with the extrinsic Q_l^e otherwise; alpha decays from 1 to 0.
 
+    **Fidelity choices** (issue 11). Where the paper is silent or differs from the authors' code
+    (``Xin-Ye-1/HIEM``, see REFERENCE.md "How the authors trained"), the default is the authors'
+    behaviour; each older behaviour of ours stays selectable:
+
+    - *When an option ends on its own* (``option_end``). Paper: when the sub-goal is reached or
+      "no longer valid". Authors: valid = visible in any of the last 4 frames. Default
+      ``"invalid"`` (theirs); ``"lost"``: as soon as it leaves the current frame (ours before).
+    - *Proxy terminal* (``proxy_terminal``). Paper: not stated. Authors: terminal only where the
+      sub-goal is reached. Default ``"reached"``; ``"reached_or_lost"``: losing the sub-goal (as
+      ``option_end`` defines it) is terminal with reward 0 too (ours before). An episode's real
+      end is terminal in both.
+    - *Termination update* (``termination_update``). Paper: equation 5 at s'. Authors: only the
+      termination layer learns (no gradient into the shared trunk), its gradient clipped on its
+      own, loss at s over the sub-goals valid at s: beta f where f >= 0, else (1 - beta)(-f), with
+      f = Q_h(s, sg) - max_valid Q_h(s, .) + xi (:func:`head_termination_loss`). Default
+      ``"head"``; ``"trunk"``: equation 5 at s' through the whole high-level net (ours before).
+    - *beta' in U* (``beta_next_from``). Paper: not stated. Authors: the target network's.
+      Default ``"target"``; ``"online"`` (ours before).
+    - *"random" rows in Q_l^e* (``low_random_rows``). Paper: not stated. Authors: left out (the
+      random sub-goal never uses Q_l^e). Default False; True keeps them (ours before).
+    - *Schedules* (``alpha_fraction`` / ``exploration_fraction``). Paper: alpha "decays"; no
+      unit. Authors: over episodes, alpha 1 for ``alpha_warmup_episodes`` (100), then linear to
+      ``alpha_final`` over ``alpha_decay_episodes`` (10,000); epsilon 1 -> 0.1 over
+      ``exploration_decay_episodes`` (10,000). Default: theirs (fractions None). A float fraction
+      selects a linear decay over that fraction of ``learn``'s steps (ours before).
+    - *Exploration per level* (``high_exploration_rate``, ``proxy_exploration_rate``). Paper: one
+      epsilon. Authors: the scheduled epsilon only for the extrinsic low level; the high level and
+      the proxy explore at a constant 0.1. Default theirs; None makes a level follow the
+      schedule (ours before). ``predict`` (evaluation) uses ``exploration_rate`` at every level,
+      so ``evaluate(exploration_rate=...)`` sets one epsilon for all, as the authors evaluated.
+    - *Sub-goals already reached* (``exclude_reached``). Paper and authors: valid. Default False;
+      True: not valid (ours, optional: such a choice teaches nothing and costs a decision).
+    - Not reproduced: the authors' proxy has an extra 20-unit layer (ours is as wide as the others).
+
     :param policy: policy class or alias ("CnnPolicy", "MlpPolicy", "MultiInputPolicy": all
         :class:`HIEMPolicy`)
     :param env: an ``ObjectSearch-v0`` env (or VecEnv, or its registered id)
@@ -172,12 +243,31 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     :param replay_buffer_class: replay buffer class (default :class:`HIEMReplayBuffer`)
     :param replay_buffer_kwargs: extra replay buffer arguments
     :param target_update_interval: env steps between target network updates (100,000)
-    :param exploration_fraction: fraction of training over which epsilon decays
-    :param exploration_initial_eps: initial epsilon of both levels
-    :param exploration_final_eps: final epsilon of both levels (0.1)
+    :param exploration_fraction: fraction of ``learn``'s steps over which epsilon decays; None
+        (default): over ``exploration_decay_episodes`` episodes (the authors')
+    :param exploration_initial_eps: initial epsilon
+    :param exploration_final_eps: final epsilon (0.1)
     :param alpha_initial: initial probability of acting with the proxy
     :param alpha_final: final probability of acting with the proxy
-    :param alpha_fraction: fraction of training over which alpha decays linearly
+    :param alpha_fraction: fraction of ``learn``'s steps over which alpha decays linearly; None
+        (default): the authors' episode schedule (``alpha_warmup_episodes``, ``alpha_decay_episodes``)
+    :param alpha_warmup_episodes: episodes at ``alpha_initial`` before alpha decays (100)
+    :param alpha_decay_episodes: episodes over which alpha then falls to ``alpha_final`` (10,000)
+    :param exploration_decay_episodes: episodes over which epsilon falls to its final value (10,000)
+    :param high_exploration_rate: constant epsilon of the high level in training (0.1, the
+        authors'); None: the scheduled epsilon
+    :param proxy_exploration_rate: constant epsilon of the proxy in training (0.1, the authors');
+        None: the scheduled epsilon
+    :param option_end: "invalid" (the sub-goal not visible in the last 4 frames ends the option,
+        the authors') or "lost" (not in the current frame)
+    :param proxy_terminal: "reached" (the proxy's episode ends only where the sub-goal is reached,
+        the authors') or "reached_or_lost"
+    :param termination_update: "head" (the authors': termination layer only, loss at s) or
+        "trunk" (equation 5 at s' through the whole high-level net)
+    :param beta_next_from: network giving beta' in U: "target" (the authors') or "online"
+    :param low_random_rows: train Q_l^e on "random"-sub-goal rows too (False: the authors')
+    :param exclude_reached: sub-goals already reached in the current frame are not valid choices
+        (issue 11: under random acting 32% of chosen object sub-goals were; False: the paper's)
     :param variant: "hiem", "hiem-proxy" (alpha=0), "hiem-low" (alpha=1), "hiem-term"
         (termination fixed to 0) or "h-dqn" (termination 0 and alpha 1)
     :param use_termination: learn and use the termination head (overrides the variant)
@@ -232,12 +322,23 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         target_update_interval: int = 100_000,
-        exploration_fraction: float = 0.1,
+        exploration_fraction: float | None = None,
         exploration_initial_eps: float = 1.0,
         exploration_final_eps: float = 0.1,
         alpha_initial: float = 1.0,
         alpha_final: float = 0.0,
-        alpha_fraction: float = 0.5,
+        alpha_fraction: float | None = None,
+        alpha_warmup_episodes: int = 100,
+        alpha_decay_episodes: int = 10_000,
+        exploration_decay_episodes: int = 10_000,
+        high_exploration_rate: float | None = 0.1,
+        proxy_exploration_rate: float | None = 0.1,
+        option_end: str = "invalid",
+        proxy_terminal: str = "reached",
+        termination_update: str = "head",
+        beta_next_from: str = "target",
+        low_random_rows: bool = False,
+        exclude_reached: bool = False,
         variant: str = "hiem",
         use_termination: bool | None = None,
         fixed_alpha: float | None = None,
@@ -263,6 +364,27 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             raise ValueError(f"unknown HIEM variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
         if fixed_alpha is not None and not 0.0 <= fixed_alpha <= 1.0:
             raise ValueError(f"fixed_alpha must be in [0, 1] or None, got {fixed_alpha}")
+        for name, value, choices in (
+            ("option_end", option_end, OPTION_ENDS),
+            ("proxy_terminal", proxy_terminal, PROXY_TERMINALS),
+            ("termination_update", termination_update, TERMINATION_UPDATES),
+            ("beta_next_from", beta_next_from, BETA_SOURCES),
+        ):
+            if value not in choices:
+                raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(choices)}")
+        for name, rate in (
+            ("high_exploration_rate", high_exploration_rate),
+            ("proxy_exploration_rate", proxy_exploration_rate),
+        ):
+            if rate is not None and not 0.0 <= rate <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1] or None, got {rate}")
+        for name, count in (
+            ("alpha_warmup_episodes", alpha_warmup_episodes),
+            ("alpha_decay_episodes", alpha_decay_episodes),
+            ("exploration_decay_episodes", exploration_decay_episodes),
+        ):
+            if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {count!r}")
         super().__init__(
             policy,
             env,
@@ -297,6 +419,18 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.alpha_initial = alpha_initial
         self.alpha_final = alpha_final
         self.alpha_fraction = alpha_fraction
+        self.alpha_warmup_episodes = alpha_warmup_episodes
+        self.alpha_decay_episodes = alpha_decay_episodes
+        self.exploration_decay_episodes = exploration_decay_episodes
+        self.high_exploration_rate = high_exploration_rate
+        self.proxy_exploration_rate = proxy_exploration_rate
+        self.option_end = option_end
+        self.proxy_terminal = proxy_terminal
+        self.termination_update = termination_update
+        self.beta_next_from = beta_next_from
+        self.low_random_rows = low_random_rows
+        self.exclude_reached = exclude_reached
+        self._n_episodes = 0
         self.max_option_steps = max_option_steps
         self.termination_margin = termination_margin
         self.deliberation_cost = deliberation_cost
@@ -370,11 +504,12 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.exploration_schedule = LinearSchedule(
             self.exploration_initial_eps,
             self.exploration_final_eps,
-            self.exploration_fraction,
+            1.0 if self.exploration_fraction is None else self.exploration_fraction,
         )
         self._reset_rollout_state()
 
     def _reset_rollout_state(self) -> None:
+        self._last_valid = np.ones((self.n_envs, self.n_subgoals), dtype=bool)  # of the last _hierarchy_step
         self._train_state: HIEMState | None = None
         self._episode_starts = np.ones(self.n_envs, dtype=bool)
         self._step_cache: dict[str, Any] = {}
@@ -384,10 +519,24 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self._n_calls = 0
 
     def _alpha_at(self, progress_remaining: float) -> float:
+        """alpha of the step schedule at ``progress_remaining`` (a fraction None decays over all of ``learn``)."""
         if self.fixed_alpha is not None:
             return self.fixed_alpha
-        done = min((1.0 - progress_remaining) / max(self.alpha_fraction, 1e-8), 1.0)
+        fraction = 1.0 if self.alpha_fraction is None else self.alpha_fraction
+        done = min((1.0 - progress_remaining) / max(fraction, 1e-8), 1.0)
         return self.alpha_initial + done * (self.alpha_final - self.alpha_initial)
+
+    def _alpha_at_episode(self, episodes: int) -> float:
+        """alpha of the authors' episode schedule after ``episodes`` finished episodes."""
+        if self.fixed_alpha is not None:
+            return self.fixed_alpha
+        done = min(max(0, episodes - self.alpha_warmup_episodes) / max(self.alpha_decay_episodes, 1), 1.0)
+        return self.alpha_initial + done * (self.alpha_final - self.alpha_initial)
+
+    def _epsilon_at_episode(self, episodes: int) -> float:
+        """epsilon of the authors' episode schedule after ``episodes`` finished episodes."""
+        done = min(episodes / max(self.exploration_decay_episodes, 1), 1.0)
+        return self.exploration_initial_eps + done * (self.exploration_final_eps - self.exploration_initial_eps)
 
     # --------------------------------------------------------------- observations
     def initial_state(self, n_envs: int = 1) -> HIEMState:
@@ -407,12 +556,41 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         # Roll the history by one frame; an episode's first frame fills the whole history.
         return HIEMState(*push_frame(state, frame, visible, starts))
 
-    def _forced_end(self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Option ends not decided by the termination head: reached, lost from view, too long."""
+    def _valid_mask(self, visible: np.ndarray, shares: np.ndarray) -> np.ndarray:
+        """Valid sub-goals: visible in the frame history (+ "random"), less the reached ones if
+        ``exclude_reached``.
+
+        :param visible: ``(n, T, L)`` labels visible in each frame of the history
+        :param shares: ``(n, L)`` label shares of the current (last) frame
+        """
+        valid = valid_subgoal_mask(visible, self.subgoal_label_ids)
+        if self.exclude_reached:
+            ids = np.asarray(self.subgoal_label_ids, dtype=np.int64)
+            threshold = np.broadcast_to(np.asarray(self.intrinsic_threshold, dtype=np.float32), (self.n_labels,))
+            valid[:, :-1] &= shares[:, ids] < threshold[ids]
+        return valid
+
+    def _forced_end(
+        self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray, visible: np.ndarray | None = None
+    ) -> tuple[np.ndarray, ...]:
+        """Option ends not decided by the termination head: reached, lost (``option_end``), too long.
+
+        :param shares: label shares of the current frame ``(n, L)``
+        :param subgoal: running sub-goal per env
+        :param option_steps: atomic actions taken in the running option
+        :param visible: labels visible in each frame of the history ending with the current one
+            ``(n, T, L)``; with ``option_end="invalid"`` a sub-goal is lost when it is in none of them
+        """
         is_object = (subgoal >= 0) & (subgoal != self.random_subgoal)
         share = subgoal_shares(shares, np.maximum(subgoal, 0), self.subgoal_label_ids)
         reached = is_object & (share >= subgoal_thresholds(self.intrinsic_threshold, subgoal, self.subgoal_label_ids))
-        lost = is_object & (share <= 0.0)
+        if self.option_end == "invalid" and visible is not None:
+            ids = np.asarray(self.subgoal_label_ids, dtype=np.int64)
+            labels = ids[np.clip(subgoal, 0, len(ids) - 1)]
+            seen = np.asarray(np.asarray(visible, dtype=bool).any(axis=1))[np.arange(len(subgoal)), labels]
+            lost = is_object & ~seen
+        else:
+            lost = is_object & (share <= 0.0)
         too_long = (subgoal >= 0) & (option_steps >= self.max_option_steps)
         return reached, lost, reached | lost | too_long
 
@@ -426,15 +604,23 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         epsilon: float,
         alpha: float,
         record: bool = False,
+        high_epsilon: float | None = None,
+        proxy_epsilon: float | None = None,
     ) -> tuple[np.ndarray, HIEMState]:
-        """One atomic action per env: end/choose options at s_t, then act with the low level."""
+        """One atomic action per env: end/choose options at s_t, then act with the low level.
+
+        ``epsilon`` explores the extrinsic low level, ``high_epsilon`` / ``proxy_epsilon`` (None:
+        ``epsilon``) the high level and the proxy.
+        """
+        high_epsilon = epsilon if high_epsilon is None else high_epsilon
         frame, shares = self._frame(obs)
         n = shares.shape[0]
         state = self._push(state, frame, shares > 0, np.asarray(episode_start, dtype=bool))
         subgoal, option_steps = state.subgoal, state.option_steps
-        valid = valid_subgoal_mask(state.visible, self.subgoal_label_ids)
+        valid = self._valid_mask(state.visible, shares)
+        self._last_valid = valid
         running = subgoal >= 0
-        reached, _, forced = self._forced_end(shares, subgoal, option_steps)
+        reached, _, forced = self._forced_end(shares, subgoal, option_steps, state.visible)
         ended = running & forced
         seg, depth = self._as_tensors(state.seg, state.depth)
         target = th.as_tensor(frame.target, device=self.device)
@@ -453,14 +639,14 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                     self._option_successes.append(bool(reached[i]))
             choose = ~running | ended
             greedy = masked_argmax(q_high, th.as_tensor(valid, device=self.device)).cpu().numpy()
-            explore = np.random.rand(n) < (0.0 if deterministic else epsilon)
+            explore = np.random.rand(n) < (0.0 if deterministic else high_epsilon)
             for i in np.flatnonzero(choose):
                 subgoal[i] = np.random.choice(np.flatnonzero(valid[i])) if explore[i] else greedy[i]
             option_steps[choose] = 0
             if record:
                 np.add.at(self._subgoal_counts, subgoal[choose], 1)
 
-        actions = self._low_level_actions(state, seg, depth, target, deterministic, epsilon, alpha)
+        actions = self._low_level_actions(state, seg, depth, target, deterministic, epsilon, alpha, proxy_epsilon)
         option_steps += 1
         state.episode_steps[:] += 1
         return actions, state
@@ -474,6 +660,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         deterministic: bool,
         epsilon: float,
         alpha: float,
+        proxy_epsilon: float | None = None,
     ) -> np.ndarray:
         n, n_actions = len(state.subgoal), self.policy.n_actions
         subgoal = th.as_tensor(state.subgoal, device=self.device)
@@ -482,7 +669,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             explore = np.zeros(n, dtype=bool)
         else:
             use_proxy = np.random.rand(n) < alpha
-            explore = np.random.rand(n) < epsilon
+            rate = np.where(use_proxy, epsilon if proxy_epsilon is None else proxy_epsilon, epsilon)
+            explore = np.random.rand(n) < rate
         is_random = state.subgoal == self.random_subgoal
         actions = np.random.randint(n_actions, size=n)
         channel = self.policy.subgoal_channel(seg, subgoal)
@@ -577,6 +765,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             epsilon=1.0 if warmup else self.exploration_rate,
             alpha=self.alpha,
             record=True,
+            high_epsilon=1.0 if warmup else self.high_exploration_rate,
+            proxy_epsilon=1.0 if warmup else self.proxy_exploration_rate,
         )
         self._train_state = state
         self._step_cache = {
@@ -585,7 +775,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 state.depth[:, -1],
                 np.asarray(self._last_obs["target"]).reshape(-1),
             ),  # type: ignore[index]
-            "valid": valid_subgoal_mask(state.visible, self.subgoal_label_ids),
+            "valid": self._last_valid,
             "subgoal": state.subgoal.copy(),
             "option_steps": state.option_steps.copy(),
         }
@@ -605,7 +795,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         cache = self._step_cache
         subgoal = cache["subgoal"]
         visible_next = np.concatenate([self._train_state.visible[:, 1:], (shares > 0)[:, None]], axis=1)
-        reached, lost, forced = self._forced_end(shares, subgoal, cache["option_steps"])
+        reached, lost, forced = self._forced_end(shares, subgoal, cache["option_steps"], visible_next)
         terminated = self._terminated(dones, infos)
         assert isinstance(replay_buffer, HIEMReplayBuffer)
         replay_buffer.add(
@@ -618,10 +808,11 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             subgoal=subgoal,
             intrinsic_reward=intrinsic_reward(shares, subgoal, self.subgoal_label_ids, self.intrinsic_threshold),
             forced_end=forced,
-            proxy_done=reached | lost | terminated,
+            proxy_done=reached | terminated | (lost if self.proxy_terminal == "reached_or_lost" else False),
             valid=cache["valid"],
-            next_valid=valid_subgoal_mask(visible_next, self.subgoal_label_ids),
+            next_valid=self._valid_mask(visible_next, shares),
         )
+        self._n_episodes += int(np.sum(dones))
         # options cut by the episode's end
         for j in np.flatnonzero(np.asarray(dones, dtype=bool) & (subgoal >= 0)):
             self._option_lengths.append(int(cache["option_steps"][j]))
@@ -635,8 +826,14 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
             for online, target in self.policy.network_pairs():
                 polyak_update(online.parameters(), target.parameters(), self.tau)
-        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
-        self.alpha = self._alpha_at(self._current_progress_remaining)
+        if self.exploration_fraction is None:
+            self.exploration_rate = self._epsilon_at_episode(self._n_episodes)
+        else:
+            self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        if self.alpha_fraction is None:
+            self.alpha = self._alpha_at_episode(self._n_episodes)
+        else:
+            self.alpha = self._alpha_at(self._current_progress_remaining)
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
         self.logger.record("rollout/alpha", self.alpha)
 
@@ -683,7 +880,15 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             for optimizer, net, loss in nets:
                 if loss.requires_grad:
                     loss.backward()
-                    th.nn.utils.clip_grad_norm_(net.parameters(), self.max_grad_norm)
+                    if net is self.policy.high and self.termination_update == "head":
+                        # the termination layer's gradient is clipped on its own (the authors')
+                        head = list(self.policy.high.term_head.parameters())
+                        ids = {id(p) for p in head}
+                        rest = [p for p in net.parameters() if id(p) not in ids]
+                        th.nn.utils.clip_grad_norm_(rest, self.max_grad_norm)
+                        th.nn.utils.clip_grad_norm_(head, self.max_grad_norm)
+                    else:
+                        th.nn.utils.clip_grad_norm_(net.parameters(), self.max_grad_norm)
                     optimizer.step()
             for key, value in losses.items():
                 logs[key].append(float(value.detach()))
@@ -696,19 +901,25 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         """The four losses of equations (3)-(6) on a batch (:class:`HIEMReplayBufferSamples`)."""
         policy, batch = self.policy, data.subgoals.shape[0]
         zero = th.zeros((), device=self.device)
-        q_both, beta_both = policy.high(
+        features = policy.high.features(
             th.cat([data.seg, data.next_seg]),
             th.cat([data.depth, data.next_depth]),
             th.cat([data.target, data.target]),
         )
+        q_both = policy.high.q_head(features)
         q, q_next = q_both[:batch], q_both[batch:]
-        beta_next = beta_both[batch:] if self.use_termination else th.zeros_like(beta_both[batch:])
         with th.no_grad():
-            q_next_target, _ = policy.high_target(data.next_seg, data.next_depth, data.target)
+            q_next_target, beta_next_target = policy.high_target(data.next_seg, data.next_depth, data.target)
+        if not self.use_termination:
+            beta_next = beta_u = th.zeros_like(q_next)
+        else:
+            beta_next = policy.high.termination(features[batch:])  # online, with gradient ("trunk")
+            beta_u = beta_next_target if self.beta_next_from == "target" else beta_next.detach()
+        with th.no_grad():
             target_r, _ = high_level_target(
                 q_next_target,
                 q_next.detach(),
-                beta_next.detach(),
+                beta_u,
                 data.subgoals,
                 data.next_valid,
                 data.forced_ends,
@@ -721,7 +932,18 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 target_r = th.maximum(target_r, data.returns)
         sg = data.subgoals.unsqueeze(1)
         losses = {"high_loss": F.mse_loss(q.gather(1, sg).squeeze(1), target_r)}
-        if self.use_termination:
+        if self.use_termination and self.termination_update == "head":
+            # the authors': the termination layer alone learns, from the trunk's features at s
+            beta_s = policy.high.termination(features[:batch].detach())
+            losses["termination_loss"] = head_termination_loss(
+                beta_s,
+                q,
+                data.subgoals,
+                data.valid,
+                data.valid.gather(1, sg).squeeze(1).float(),
+                self.termination_margin + self.deliberation_cost,
+            )
+        elif self.use_termination:
             weights = (1.0 - data.dones) * (1.0 - data.forced_ends) * data.next_valid.gather(1, sg).squeeze(1).float()
             losses["termination_loss"] = termination_loss(
                 beta_next,
@@ -736,12 +958,15 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             losses["termination_loss"] = zero
         channel = policy.subgoal_channel(data.seg, data.subgoals)
         actions = data.actions.unsqueeze(1)
+        is_object = (data.subgoals != self.random_subgoal).float()
         if self.trains_low:
             q_low = policy.low(channel, data.depth, data.target).gather(1, actions).squeeze(1)
-            losses["low_loss"] = F.mse_loss(q_low, target_r)
+            if self.low_random_rows:
+                losses["low_loss"] = F.mse_loss(q_low, target_r)
+            else:  # the "random" sub-goal never acts with Q_l^e
+                losses["low_loss"] = ((q_low - target_r) ** 2 * is_object).sum() / is_object.sum().clamp(min=1.0)
         else:
             losses["low_loss"] = zero
-        is_object = (data.subgoals != self.random_subgoal).float()
         if self.trains_proxy and is_object.sum() > 0:
             next_channel = policy.subgoal_channel(data.next_seg, data.subgoals)
             with th.no_grad():
@@ -755,6 +980,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         return losses
 
     # --------------------------------------------------------------- save / load
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_last_valid"]
+
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [
             "policy",
@@ -787,6 +1015,7 @@ __all__ = [
     "HISTORY_LENGTH",
     "VARIANTS",
     "HIEMState",
+    "head_termination_loss",
     "high_level_target",
     "termination_loss",
 ]
