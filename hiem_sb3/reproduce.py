@@ -1026,6 +1026,8 @@ def run_methods(
     figure_index: int,
     overwrite: bool,
     jobs: int = 1,
+    backend: str = "local",
+    address: str | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`run_method` for each (row, seed), ``jobs`` at a time in worker processes (1: in this one).
 
@@ -1038,10 +1040,15 @@ def run_methods(
     :param episodes: the fixed evaluation episodes
     :param figure_index: index in ``episodes`` of the Fig. 3 start
     :param overwrite: redo runs whose results exist
-    :param jobs: runs at once (each process uses ``settings.num_threads`` torch threads)
+    :param jobs: runs at once (each process uses ``settings.num_threads`` torch threads); with
+        ``backend="ray"`` and no ``address``, the CPUs of the local Ray cluster
+    :param backend: ``"local"`` (worker processes of this machine) or ``"ray"`` (:func:`run_on_ray`)
+    :param address: with ``backend="ray"``, the cluster to join (None: start a local one)
     """
     if jobs < 1:
         raise SystemExit(f"--jobs must be at least 1, got {jobs}")
+    if backend not in BACKENDS:
+        raise SystemExit(f"unknown --backend {backend!r}; valid: {', '.join(BACKENDS)}")
     keys = with_stages(keys, settings)
     tasks = [(k, s) for k in keys for s in run_seeds(settings, k)]
     depends = {(k, s): (settings.methods[k].init_from, s) for k, s in tasks if settings.methods[k].init_from}
@@ -1053,6 +1060,8 @@ def run_methods(
     def job(task: tuple[str, int]) -> tuple[Any, ...]:
         return (task[0], settings, out, episodes, figure_index, overwrite, task[1])
 
+    if backend == "ray":
+        return run_on_ray(tasks, depends, job, jobs, keys, address)
     if jobs == 1 or len(tasks) < 2:
         done: dict[tuple[str, int], dict[str, Any]] = {}
         for task in sorted(tasks, key=lambda t: (keys.index(t[0]), t[1])):  # stages precede their rows
@@ -1078,6 +1087,78 @@ def run_methods(
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
                 results[running.pop(future)] = future.result()  # a failed run stops the table
+    return [results[t] for t in sorted(results, key=lambda t: (keys.index(t[0]), t[1]))]
+
+
+#: Where runs execute: ``local`` worker processes, or tasks on a Ray cluster (``pip install hiem[ray]``).
+BACKENDS = ("local", "ray")
+#: Times Ray runs a failed (row, seed) again, on a crashed worker or a raised error, before reporting it.
+RAY_RETRIES = 2
+
+
+def run_on_ray(
+    tasks: Sequence[tuple[str, int]],
+    depends: dict[tuple[str, int], tuple[str | None, int]],
+    job: Any,
+    jobs: int,
+    keys: Sequence[str],
+    address: str | None = None,
+) -> list[dict[str, Any]]:
+    """Run each (row, seed) as a Ray task, each once the stage it starts from has finished.
+
+    ``ray.init()`` starts a local cluster of ``jobs`` CPUs unless ``address`` names one to join
+    (there ``--out`` must be a folder every node sees). A task takes one CPU; Ray retries a failed
+    one :data:`RAY_RETRIES` times. Runs that still fail, and the runs waiting on them, are reported
+    together at the end; the results of the others are saved in their folders all the same.
+
+    :param tasks: the (row, seed) runs
+    :param depends: run -> the stage run it starts from
+    :param job: run -> the arguments of :func:`_run_method_job`
+    :param jobs: CPUs of a local cluster
+    :param keys: the rows, in table order
+    :param address: Ray cluster address (None: a local cluster)
+    """
+    try:
+        import ray
+    except ImportError as err:
+        raise SystemExit("--backend ray needs Ray: pip install 'hiem[ray]'") from err
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address)
+        else:
+            ray.init(num_cpus=jobs, include_dashboard=False)
+    remote = ray.remote(num_cpus=1, max_retries=RAY_RETRIES, retry_exceptions=True)(_run_method_job)
+    results: dict[tuple[str, int], dict[str, Any]] = {}
+    failed: dict[tuple[str, int], str] = {}
+    waiting = list(tasks)
+    running: dict[Any, tuple[str, int]] = {}
+    try:
+        while waiting or running:
+            for task in list(waiting):
+                dep = depends.get(task)
+                if dep in failed:
+                    waiting.remove(task)
+                    failed[task] = f"not run: its stage {dep[0]} (seed {dep[1]}) failed"
+                elif dep is None or dep in results:
+                    waiting.remove(task)
+                    running[remote.remote(job(task))] = task
+            if not running:
+                break
+            ready, _ = ray.wait(list(running), num_returns=1)
+            for ref in ready:
+                task = running.pop(ref)
+                try:
+                    results[task] = ray.get(ref)
+                except Exception as err:  # the task's error after its retries
+                    failed[task] = f"failed after {RAY_RETRIES} retries: {type(err).__name__}: {err}"
+                    print(f"{task[0]} (seed {task[1]}) {failed[task]}", flush=True)
+    finally:
+        if started:
+            ray.shutdown()
+    if failed:
+        report = "; ".join(f"{k} seed {s}: {why}" for (k, s), why in sorted(failed.items()))
+        raise SystemExit(f"{len(failed)} of {len(tasks)} runs did not finish on Ray: {report}")
     return [results[t] for t in sorted(results, key=lambda t: (keys.index(t[0]), t[1]))]
 
 
@@ -1340,6 +1421,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=int, default=None, help="number of fixed evaluation episodes")
     parser.add_argument("--overwrite", action="store_true", help="redo methods whose results exist")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, one process each (default 1)")
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default="local", help="local worker processes (default) or Ray tasks"
+    )
+    parser.add_argument(
+        "--address", default=None, help="with --backend ray: the cluster to join (default: start a local one)"
+    )
     return parser.parse_args(argv)
 
 
@@ -1434,7 +1521,7 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     start = time.perf_counter()
     figure_index = figure_episode(settings, episodes)
-    run_methods(keys, settings, out, episodes, figure_index, args.overwrite, args.jobs)
+    run_methods(keys, settings, out, episodes, figure_index, args.overwrite, args.jobs, args.backend, args.address)
     # the table covers every (row, seed) with a saved result, so runs of different --methods / --seeds add up
     rows = [summarize_row(runs) for key in settings.methods if (runs := saved_runs(out, key))]
     table = make_table(rows)

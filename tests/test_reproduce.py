@@ -283,3 +283,21 @@ def test_a_setting_added_since_a_folder_was_written_counts_as_its_default(tmp_pa
     assert reproduce.settings_conflicts(older, current, tmp_path) == []
     assert reproduce.settings_conflicts(older, {**current, "resolution": 40}, tmp_path) == ["resolution"]
     assert FULL.resolution == QUICK.resolution == 32  # the packaged perception model's
+
+
+def test_quick_on_a_local_ray_cluster_of_two(tmp_path: Path) -> None:
+    """``--backend ray``: every (row, seed) a Ray task, stages before their rows, one merged table."""
+    pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'hiem[ray]'); CI does not install it")
+    summary = reproduce.run(
+        ["--quick", "--out", str(tmp_path), "--backend", "ray", "--jobs", "2", "--methods", "random,h-dqn"]
+    )
+    assert {"random", "h-dqn"} <= set(summary["results"])
+    assert (tmp_path / "methods" / "h-dqn" / "seed0" / "result.json").exists()
+    assert (tmp_path / "methods" / "proxy" / "seed0" / "model.zip").exists()
+    assert "h-DQN" in (tmp_path / "table.md").read_text()
+
+
+def test_unknown_backend_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        reproduce.parse_args(["--quick", "--backend", "spark"])
+    assert "invalid choice: 'spark' (choose from 'local', 'ray')" in capsys.readouterr().err
