@@ -8,8 +8,8 @@ of its observation table once and hand the results out as extra observation keys
 (``ObjectSearchVectorEnv(pooled_resolution=r)``). Nothing here reads a pose, a cell or a
 distance: the keys carry no privileged quantity.
 
-The arithmetic is the one of :mod:`hiem_sb3.common.subgoals` (``downsample_segmentation``,
-``downsample_depth``, ``quantize_shares``, ``quantize_depth``), bit for bit (a test pins it).
+:mod:`hiem_sb3.common.subgoals` pools every frame with these same functions, so the keys equal
+what the agent would compute itself, bit for bit (a test pins it).
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ def _bins(size: int, out: int) -> np.ndarray:
     return (np.arange(size, dtype=np.int64) * out) // size
 
 
-def pool_segmentation(segmentation: np.ndarray, n_labels: int, resolution: int) -> np.ndarray:
-    """Per-label area share of each of ``resolution x resolution`` cells, quantised (rounded up) to uint8.
+def share_maps(segmentation: np.ndarray, n_labels: int, resolution: int) -> np.ndarray:
+    """Per-label area share of each of ``resolution x resolution`` cells (area pooling of the one-hot maps).
 
     :param segmentation: ``(B, H, W)`` label ids
     :param n_labels: number of labels
     :param resolution: cells per side
-    :return: uint8 ``(B, resolution, resolution, n_labels)`` (channels last)
+    :return: float32 ``(B, resolution, resolution, n_labels)`` (channels last)
     """
     seg = np.asarray(segmentation)
     batch, height, width = seg.shape
@@ -44,18 +44,15 @@ def pool_segmentation(segmentation: np.ndarray, n_labels: int, resolution: int) 
     flat = (np.arange(batch, dtype=np.int64)[:, None, None] * n_cells + cell) * n_labels + seg.astype(np.int64)
     counts = np.bincount(flat.ravel(), minlength=batch * n_cells * n_labels).astype(np.float32)
     area = np.bincount(cell.ravel(), minlength=n_cells).astype(np.float32)
-    shares = counts.reshape(batch, n_cells, n_labels) / area[:, None]
-    quantised = np.ceil(np.clip(shares, 0.0, 1.0) * 255.0 - 1e-4).astype(np.uint8)
-    return quantised.reshape(batch, resolution, resolution, n_labels)
+    return (counts.reshape(batch, n_cells, n_labels) / area[:, None]).reshape(batch, resolution, resolution, n_labels)
 
 
-def pool_depth(depth: np.ndarray, resolution: int, max_depth: float) -> np.ndarray:
-    """Mean depth of each cell as a share of ``max_depth``, quantised (rounded) to uint8.
+def mean_depth_maps(depth: np.ndarray, resolution: int) -> np.ndarray:
+    """Mean depth of each of ``resolution x resolution`` cells (area pooling).
 
     :param depth: ``(B, H, W)`` metres
     :param resolution: cells per side
-    :param max_depth: depth that maps to 255
-    :return: uint8 ``(B, resolution, resolution)``
+    :return: float32 ``(B, resolution, resolution)``
     """
     dep = np.asarray(depth, dtype=np.float32)
     batch, height, width = dep.shape
@@ -65,8 +62,46 @@ def pool_depth(depth: np.ndarray, resolution: int, max_depth: float) -> np.ndarr
     flat = (np.arange(batch, dtype=np.int64)[:, None] * n_cells + cell[None]).ravel()
     sums = np.bincount(flat, weights=dep.reshape(batch, -1).ravel(), minlength=batch * n_cells)
     area = np.bincount(cell, minlength=n_cells)
-    mean = (sums.reshape(batch, n_cells) / area).astype(np.float32).reshape(batch, resolution, resolution)
-    return np.round(np.clip(mean / max_depth, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return (sums.reshape(batch, n_cells) / area).astype(np.float32).reshape(batch, resolution, resolution)
+
+
+def quantize_shares(shares: np.ndarray) -> np.ndarray:
+    """Shares in [0, 1] -> uint8, rounding up so that a visible label never becomes 0.
+
+    :param shares: shares in [0, 1]
+    """
+    return np.ceil(np.clip(shares, 0.0, 1.0) * 255.0 - 1e-4).astype(np.uint8)
+
+
+def quantize_depth(depth: np.ndarray, max_depth: float) -> np.ndarray:
+    """Depth in metres -> uint8 share of ``max_depth`` (rounded).
+
+    :param depth: metres
+    :param max_depth: depth that maps to 255
+    """
+    return np.round(np.clip(depth / max_depth, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def pool_segmentation(segmentation: np.ndarray, n_labels: int, resolution: int) -> np.ndarray:
+    """:func:`share_maps`, quantised (rounded up) to uint8.
+
+    :param segmentation: ``(B, H, W)`` label ids
+    :param n_labels: number of labels
+    :param resolution: cells per side
+    :return: uint8 ``(B, resolution, resolution, n_labels)`` (channels last)
+    """
+    return quantize_shares(share_maps(segmentation, n_labels, resolution))
+
+
+def pool_depth(depth: np.ndarray, resolution: int, max_depth: float) -> np.ndarray:
+    """:func:`mean_depth_maps` as a share of ``max_depth``, quantised (rounded) to uint8.
+
+    :param depth: ``(B, H, W)`` metres
+    :param resolution: cells per side
+    :param max_depth: depth that maps to 255
+    :return: uint8 ``(B, resolution, resolution)``
+    """
+    return quantize_depth(mean_depth_maps(depth, resolution), max_depth)
 
 
 def pooled_table(

@@ -15,6 +15,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from hiem_envs.cache import label_areas
+from hiem_envs.pooling import mean_depth_maps, share_maps
+from hiem_envs.pooling import quantize_depth as quantize_depth  # re-exported: HIEM's frame code imports them here
+from hiem_envs.pooling import quantize_shares as quantize_shares
 
 #: Number of past frames the policy sees (and over which visibility counts).
 HISTORY_LENGTH = 4
@@ -95,15 +98,10 @@ def label_shares(segmentation: np.ndarray, n_labels: int) -> np.ndarray:
     return label_areas(segmentation, n_labels)
 
 
-def _bins(size: int, out: int) -> np.ndarray:
-    # Output cell of each input row/column (area pooling, works for any size >= out).
-    return (np.arange(size, dtype=np.int64) * out) // size
-
-
 def downsample_segmentation(
     segmentation: np.ndarray, n_labels: int, resolution: int = 10, channels_last: bool = False
 ) -> np.ndarray:
-    """Per-label area pooling of the one-hot segmentation maps.
+    """Per-label area pooling of the one-hot segmentation maps (:func:`hiem_envs.pooling.share_maps`).
 
     Cell ``(l, i, j)`` of the result is the share of output cell ``(i, j)`` covered by label ``l``
     (so a label is visible in the image iff some of its cells are non-zero).
@@ -117,47 +115,22 @@ def downsample_segmentation(
     seg = np.asarray(segmentation)
     if seg.ndim == 2:
         seg = seg[None]
-    batch, height, width = seg.shape
+    height, width = seg.shape[1:]
     if height < resolution or width < resolution:
         raise ValueError(f"segmentation {height}x{width} is smaller than the policy resolution {resolution}")
-    rows, cols = _bins(height, resolution), _bins(width, resolution)
-    cell = (rows[:, None] * resolution + cols[None, :])[None]  # (1, H, W)
-    n_cells = resolution * resolution
-    flat = (np.arange(batch, dtype=np.int64)[:, None, None] * n_cells + cell) * n_labels + seg.astype(np.int64)
-    counts = np.bincount(flat.ravel(), minlength=batch * n_cells * n_labels).astype(np.float32)
-    area = np.bincount(cell.ravel(), minlength=n_cells).astype(np.float32)
-    maps = (counts.reshape(batch, n_cells, n_labels) / area[:, None]).reshape(batch, resolution, resolution, n_labels)
+    maps = share_maps(seg, n_labels, resolution)
     return maps if channels_last else np.ascontiguousarray(maps.transpose(0, 3, 1, 2))
 
 
 def downsample_depth(depth: np.ndarray, resolution: int = 10) -> np.ndarray:
-    """Area-mean of a depth map.
+    """Area-mean of a depth map (:func:`hiem_envs.pooling.mean_depth_maps`).
 
     :param depth: shape ``(B, H, W)``
     :param resolution: side of the square output
     :return: float32 array ``(B, resolution, resolution)``
     """
     dep = np.asarray(depth, dtype=np.float32)
-    if dep.ndim == 2:
-        dep = dep[None]
-    batch, height, width = dep.shape
-    rows, cols = _bins(height, resolution), _bins(width, resolution)
-    n_cells = resolution * resolution
-    cell = (rows[:, None] * resolution + cols[None, :]).ravel()
-    flat = (np.arange(batch, dtype=np.int64)[:, None] * n_cells + cell[None]).ravel()
-    sums = np.bincount(flat, weights=dep.reshape(batch, -1).ravel(), minlength=batch * n_cells)
-    area = np.bincount(cell, minlength=n_cells)
-    return (sums.reshape(batch, n_cells) / area).astype(np.float32).reshape(batch, resolution, resolution)
-
-
-def quantize_shares(shares: np.ndarray) -> np.ndarray:
-    """Shares in [0, 1] -> uint8, rounding up so that a visible label never becomes 0."""
-    return np.ceil(np.clip(shares, 0.0, 1.0) * 255.0 - 1e-4).astype(np.uint8)
-
-
-def quantize_depth(depth: np.ndarray, max_depth: float) -> np.ndarray:
-    """Depth in metres -> uint8 share of ``max_depth``."""
-    return np.round(np.clip(depth / max_depth, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return mean_depth_maps(dep[None] if dep.ndim == 2 else dep, resolution)
 
 
 def valid_subgoal_mask(visible_history: np.ndarray, subgoal_label_ids: Sequence[int]) -> np.ndarray:
