@@ -14,11 +14,16 @@ trained on (``gym.make("ObjectSearch-v0", **env_kwargs)``), how it was trained a
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
 
+import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+
+from hiem_envs.pooling import POOLED_KEYS
 
 PRETRAINED_DIR = Path(__file__).with_name("pretrained")
 
@@ -70,7 +75,7 @@ def save_pretrained(
     out_dir: str | Path = PRETRAINED_DIR,
     **manifest: Any,
 ) -> Path:
-    """Write ``NAME.zip`` (without the replay buffer) and ``NAME.json`` for a model worth shipping.
+    """Write ``NAME.zip`` (without the replay buffer or optimiser statistics) and ``NAME.json``.
 
     :param model: a trained HIEM or OptionCritic
     :param name: the agent's name, e.g. ``"hiem-apartment"``
@@ -83,7 +88,27 @@ def save_pretrained(
         raise ValueError(f"cannot ship a {algo}; valid algorithms: {', '.join(_algorithms())}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model.save(out / f"{name}.zip")
+    # a shipped agent is for acting and fine-tuning: its optimisers' running statistics would
+    # double the file, so they are saved empty (and restored on `model` afterwards)
+    optimizers = [v for v in vars(model.policy).values() if isinstance(v, th.optim.Optimizer)]
+    states = [copy.deepcopy(opt.state_dict()) for opt in optimizers]
+    # the per-pose pooled keys of the vector env only speed pooling up (the inputs are the same, bit
+    # for bit), so the agent is saved with the plain env's space and loads on gym.make(...) too
+    space = model.observation_space
+    plain = (
+        spaces.Dict({k: v for k, v in space.spaces.items() if k not in POOLED_KEYS})
+        if isinstance(space, spaces.Dict)
+        else space
+    )
+    try:
+        for opt in optimizers:
+            opt.state.clear()
+        model.observation_space = plain
+        model.save(out / f"{name}.zip")
+    finally:
+        model.observation_space = space
+        for opt, state in zip(optimizers, states, strict=True):
+            opt.load_state_dict(state)
     info = {"name": name, "algo": algo, "env_kwargs": env_kwargs, **manifest}
     (out / f"{name}.json").write_text(json.dumps(info, indent=1, sort_keys=True, default=str) + "\n")
     return out / f"{name}.zip"

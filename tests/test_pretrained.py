@@ -24,7 +24,11 @@ def test_save_list_and_load_round_trip(monkeypatch, tmp_path):
     env = gym.make("ObjectSearch-v0", scene=tiny_spec(), resolution=16)
     model = HIEM("CnnPolicy", env, learning_starts=20, buffer_size=200, policy_kwargs={"net_arch": 16}, seed=0)
     model.learn(60)
+    optimizers = [v for v in vars(model.policy).values() if isinstance(v, torch.optim.Optimizer)]
+    before = [len(o.state) for o in optimizers]
+    assert any(before)  # trained: the optimisers hold running statistics
     pretrained.save_pretrained(model, "tiny-hiem", {"scene": "tiny"}, out_dir=tmp_path, results={"spl": 0.5})
+    assert [len(o.state) for o in optimizers] == before  # shipped without them, but the model keeps its own
     (tmp_path / "orphan.json").write_text("{}")  # a manifest without its model is not listed
     assert pretrained.list_pretrained() == ["tiny-hiem"]
     info = pretrained.pretrained_info("tiny-hiem")
