@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import pytest
+import torch as th
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_envs.scenes.layout import single_room
@@ -32,3 +33,12 @@ def studio_env():
     env = gym.make("ObjectSearch-v0", scene="studio")
     yield env
     env.close()
+
+
+@pytest.fixture()
+def one_thread():
+    """One torch thread for the test, then the previous setting back."""
+    previous = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(previous)

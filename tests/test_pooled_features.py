@@ -29,12 +29,7 @@ PRIVILEGED_INFO = (
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # small nets: one torch thread (conftest)
 
 
 def test_pooled_keys_are_the_frames_hiem_computes_from_the_images() -> None:

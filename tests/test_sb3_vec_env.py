@@ -7,7 +7,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch as th
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
@@ -26,12 +25,7 @@ from tests.test_vector_env import assert_same
 ENV_KWARGS: dict[str, Any] = {"scene": tiny_spec(), "resolution": 16, "max_episode_steps": 6}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")  # small nets: one torch thread (conftest)
 
 
 def _strip_time(infos: list[dict[str, Any]]) -> list[dict[str, Any]]:
