@@ -40,6 +40,13 @@ def assert_same(a: Any, b: Any, where: str = "") -> None:
         assert type(a) is type(b) and a == b, f"{where}: {a!r} != {b!r}"
 
 
+def step_both(native: Any, sync: Any, rng: np.random.Generator, n_steps: int, where: str) -> None:
+    """The same random actions into both envs, ``n_steps`` times, with identical results each time."""
+    for t in range(n_steps):
+        actions = rng.integers(6, size=N)
+        assert_same(native.step(actions), sync.step(actions), f"{where} {t}")
+
+
 def make_pair(mode: str, **kwargs: Any) -> tuple[gym.vector.VectorEnv, gym.vector.VectorEnv]:
     args = {**KWARGS, **kwargs}
     native = gym.make_vec("ObjectSearch-v0", N, vectorization_mode="vector_entry_point", autoreset_mode=mode, **args)
@@ -69,9 +76,7 @@ def test_bit_identical_to_single_envs_across_episode_ends(mode: str) -> None:
     # reseeding mid-run, and reset options shared by all sub-envs
     opts = {"target": "plant", "start_pose": (4, 1, 0)}
     assert_same(native.reset(seed=3, options=dict(opts)), sync.reset(seed=3, options=dict(opts)), "options")
-    for t in range(10):
-        actions = rng.integers(6, size=N)
-        assert_same(native.step(actions), sync.step(actions), f"after options, step {t}")
+    step_both(native, sync, rng, 10, "after options, step")
     native.close()
     sync.close()
 
@@ -165,9 +170,7 @@ def test_bad_actions_and_options_leave_the_env_usable() -> None:
         native.reset(options={"goal": 3})
     assert (vec.poses, [g.bit_generator.state for g in vec.np_random]) == before
     rng = np.random.default_rng(3)
-    for t in range(20):
-        actions = rng.integers(6, size=N)
-        assert_same(native.step(actions), sync.step(actions), f"step {t}")
+    step_both(native, sync, rng, 20, "step")
     native.close()
     sync.close()
 
