@@ -49,7 +49,13 @@ HIEM-proxy keep their fixed alpha). The fixed episodes are played side by side, 
 
 **Resuming**: a (row, seed) whose ``methods/<row>/seed<k>/result.json`` exists is not trained
 again (its saved result is used), so re-running the same command after an interruption continues
-with the remaining runs (a run interrupted mid-training starts again from scratch). Delete a run's
+with the remaining runs. A run in training writes a checkpoint every ``checkpoint_freq`` frames
+(``methods/<row>/seed<k>/checkpoints/``: model, optimisers, schedules, random generators, its
+learning curve so far; the replay buffer is left out, it would be hundreds of MB a run); with
+``--resume`` an interrupted run continues from its last checkpoint (the episodes that were in
+progress start afresh and the replay buffer refills for ``learning_starts`` frames before the
+updates go on, so the result is not bit-identical to an uninterrupted run's), without it the run
+starts again from scratch. Delete a run's
 folder to redo it, or pass ``--overwrite`` to redo all. The fixed episodes are read back from
 ``episodes.json`` so that every run is judged on the same ones, and a folder written with other
 settings (``settings.json``) is refused rather than mixed; rows added since (or a row whose spec
@@ -67,6 +73,7 @@ import hashlib
 import itertools
 import json
 import math
+import shutil
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -88,6 +95,13 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
+from hiem_sb3.common.checkpoints import (
+    CHECKPOINTS,
+    ResumableCheckpointCallback,
+    checkpoint_extra,
+    latest_checkpoint,
+    restore_checkpoint,
+)
 from hiem_sb3.common.evaluation import (
     Episode,
     evaluate,
@@ -171,6 +185,7 @@ class Settings:
     :param figure_quantile: the Fig. 3 start is the fixed episode whose shortest path is at this
         quantile of all of theirs (the paper's start was 39 steps away, against a 25.6 mean)
     :param progress_freq: env frames between progress lines
+    :param checkpoint_freq: env frames between a training run's checkpoints (``--resume``); 0: none
     :param methods: the rows and stages, in the paper's order (a stage before the rows that start from it)
     """
 
@@ -200,6 +215,7 @@ class Settings:
     num_threads: int = 1
     figure_quantile: float = 0.8
     progress_freq: int = 50_000
+    checkpoint_freq: int = 100_000
     methods: dict[str, MethodSpec] = field(default_factory=dict)
 
 
@@ -317,6 +333,7 @@ QUICK = replace(
     decay_episodes=5,
     alpha_warmup_episodes=1,
     progress_freq=200,
+    checkpoint_freq=200,
     methods=_rows(400),
 )
 
@@ -726,12 +743,34 @@ class CurveCallback(ObjectSearchEvalCallback):
         """Seconds of training so far, evaluations left out."""
         return time.perf_counter() - self.start - self.eval_wall
 
+    def out_of_episodes(self) -> bool:
+        """Whether the training episode budget is spent."""
+        return bool(self.max_episodes and self.n_episodes >= self.max_episodes)
+
+    def extra_state(self, init: dict[str, Any] | None) -> dict[str, Any]:
+        """What a checkpoint keeps of this callback beyond the evaluations (and the run's ``init``).
+
+        :param init: the run's stage init record (kept with the checkpoint, for the result)
+        """
+        return {"curve": self.curve, "n_episodes": self.n_episodes, "train_wall": self.train_wall(), "init": init}
+
+    def set_extra_state(self, state: dict[str, Any]) -> dict[str, Any] | None:
+        """Restore :meth:`extra_state`; returns the run's ``init`` record.
+
+        :param state: from :meth:`extra_state`
+        """
+        self.curve = list(state["curve"])
+        self.n_episodes = int(state["n_episodes"])
+        self.start, self.eval_wall = time.perf_counter() - float(state["train_wall"]), 0.0
+        init: dict[str, Any] | None = state["init"]
+        return init
+
     def _on_step(self) -> bool:
         dones = self.locals.get("dones")
         if dones is not None:
             self.n_episodes += int(np.sum(dones))
         keep_going = super()._on_step()
-        return keep_going and not (self.max_episodes and self.n_episodes >= self.max_episodes)
+        return keep_going and not self.out_of_episodes()
 
     def _evaluate(self) -> dict[str, Any]:
         wall = self.train_wall()
@@ -857,6 +896,31 @@ def _hierarchy_stats(model: Any) -> dict[str, Any]:
     }
 
 
+def _init_from_stage(model: Any, spec: MethodSpec, out: Path, seed: int) -> dict[str, Any]:
+    """Copy ``spec.init_parts`` of the stage ``spec.init_from`` (same seed) into ``model``.
+
+    :param model: the row's new model
+    :param spec: the row
+    :param out: the output folder
+    :param seed: the seed (the stage's run of the same seed)
+    :return: the stage, the parts, the frozen ones and the parts' fingerprints in the source and
+        right after the copy (the result's ``init``)
+    """
+    assert spec.init_from is not None
+    source = method_folder(out, spec.init_from, seed) / "model.zip"
+    if not source.exists():
+        raise FileNotFoundError(f"{spec.label} starts from {spec.init_from!r}, seed {seed}: no {source}")
+    model.init_from(source, parts=spec.init_parts, freeze=spec.freeze)
+    src = type(model).load(source, device="cpu")
+    return {
+        "from": spec.init_from,
+        "parts": list(spec.init_parts),
+        "frozen": list(model.frozen_parts),
+        "source": {p: part_fingerprint(src, p) for p in spec.init_parts},
+        "start": {p: part_fingerprint(model, p) for p in spec.init_parts},
+    }
+
+
 def run_method(
     key: str,
     settings: Settings,
@@ -865,6 +929,7 @@ def run_method(
     figure_index: int = 0,
     overwrite: bool = False,
     seed: int | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Train (if learned), checkpoint and evaluate one (row, seed); skip it when its result exists.
 
@@ -879,6 +944,7 @@ def run_method(
     :param figure_index: index in ``episodes`` of the Fig. 3 start
     :param overwrite: redo the run even if its result exists
     :param seed: the seed (None: the first of ``settings.seeds``)
+    :param resume: continue from the run's last checkpoint, if it has one (else it starts afresh)
     :return: the run's result (also written to ``methods/<key>/seed<seed>/result.json``)
     """
     spec = settings.methods[key]
@@ -915,19 +981,11 @@ def run_method(
         train_env = make_vec(settings, spec, settings.n_envs, seed, perception)
         closing.append(train_env)
         model = build_model(spec, settings, train_env, seed)
-        if spec.init_from is not None:
-            source = method_folder(out, spec.init_from, seed) / "model.zip"
-            if not source.exists():
-                raise FileNotFoundError(f"{spec.label} starts from {spec.init_from!r}, seed {seed}: no {source}")
-            model.init_from(source, parts=spec.init_parts, freeze=spec.freeze)
-            src = type(model).load(source, device="cpu")
-            init = {
-                "from": spec.init_from,
-                "parts": list(spec.init_parts),
-                "frozen": list(model.frozen_parts),
-                "source": {p: part_fingerprint(src, p) for p in spec.init_parts},
-                "start": {p: part_fingerprint(model, p) for p in spec.init_parts},
-            }
+        checkpoint = latest_checkpoint(folder) if resume else None
+        if checkpoint is None:
+            shutil.rmtree(folder / CHECKPOINTS, ignore_errors=True)  # a fresh run's checkpoints only
+        if checkpoint is None and spec.init_from is not None:
+            init = _init_from_stage(model, spec, out, seed)
         # the curves' and the final evaluations (the latter in chunks of n_curve_episodes)
         evaluator = make_vec(settings, spec, min(settings.n_curve_episodes, len(episodes)), seed + 10_000, perception)
         closing.append(evaluator)
@@ -939,8 +997,33 @@ def run_method(
             folder,
             max_episodes=spec.episodes,
         )
+        start_frames = 0
+        if checkpoint is not None:
+            model = type(model).load(checkpoint / "model.zip", env=train_env, device=model.device)
+            start_frames = restore_checkpoint(model, train_env, eval_cb, checkpoint, who="hiem-reproduce")
+            init = eval_cb.set_extra_state(checkpoint_extra(checkpoint))
+            # the replay buffer is not checkpointed: it refills before the updates go on
+            model.learning_starts = start_frames + int(getattr(model, "learning_starts", 0))
+            print(f"{spec.label}, seed {seed}: resumed at {start_frames} frames ({checkpoint})", flush=True)
         progress = ProgressCallback(f"{spec.label}, seed {seed}", spec.timesteps, settings.progress_freq, eval_cb)
-        model.learn(spec.timesteps, callback=CallbackList([eval_cb, progress]))
+        callbacks: list[BaseCallback] = [eval_cb, progress]
+        if settings.checkpoint_freq > 0:
+            callbacks.append(
+                ResumableCheckpointCallback(
+                    folder / CHECKPOINTS,
+                    settings.checkpoint_freq,
+                    train_env,
+                    eval_cb,
+                    start=start_frames,
+                    extra_state=lambda: eval_cb.extra_state(init),
+                )
+            )
+        if spec.timesteps > start_frames and not eval_cb.out_of_episodes():
+            model.learn(
+                spec.timesteps - start_frames,
+                callback=CallbackList(callbacks),
+                reset_num_timesteps=start_frames == 0,
+            )
         train_wall, n_train_episodes, curve = eval_cb.train_wall(), eval_cb.n_episodes, eval_cb.curve
         stats = _hierarchy_stats(model)
         model.save(folder / "model")
@@ -996,12 +1079,12 @@ def run_method(
 
 
 def _run_method_job(args: tuple[Any, ...]) -> dict[str, Any]:
-    key, settings, out, episodes, figure_index, overwrite, seed = args
+    key, settings, out, episodes, figure_index, overwrite, seed, resume = args
     import hiem_envs  # noqa: F401  (registers ObjectSearch-v0 in the worker)
 
     if settings.num_threads > 0:
         th.set_num_threads(settings.num_threads)
-    return run_method(key, settings, out, episodes, figure_index, overwrite, seed)
+    return run_method(key, settings, out, episodes, figure_index, overwrite, seed, resume)
 
 
 def with_stages(keys: Sequence[str], settings: Settings) -> list[str]:
@@ -1028,6 +1111,7 @@ def run_methods(
     jobs: int = 1,
     backend: str = "local",
     address: str | None = None,
+    resume: bool = False,
 ) -> list[dict[str, Any]]:
     """:func:`run_method` for each (row, seed), ``jobs`` at a time in worker processes (1: in this one).
 
@@ -1044,6 +1128,7 @@ def run_methods(
         ``backend="ray"`` and no ``address``, the CPUs of the local Ray cluster
     :param backend: ``"local"`` (worker processes of this machine) or ``"ray"`` (:func:`run_on_ray`)
     :param address: with ``backend="ray"``, the cluster to join (None: start a local one)
+    :param resume: runs interrupted in training continue from their last checkpoint
     """
     if jobs < 1:
         raise SystemExit(f"--jobs must be at least 1, got {jobs}")
@@ -1058,7 +1143,7 @@ def run_methods(
     tasks.sort(key=priority.__getitem__)
 
     def job(task: tuple[str, int]) -> tuple[Any, ...]:
-        return (task[0], settings, out, episodes, figure_index, overwrite, task[1])
+        return (task[0], settings, out, episodes, figure_index, overwrite, task[1], resume)
 
     if backend == "ray":
         return run_on_ray(tasks, depends, job, jobs, keys, address)
@@ -1420,6 +1505,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=None, help="one seed (as --seeds N)")
     parser.add_argument("--episodes", type=int, default=None, help="number of fixed evaluation episodes")
     parser.add_argument("--overwrite", action="store_true", help="redo methods whose results exist")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="runs interrupted in training continue from their last checkpoint (else they start afresh)",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, one process each (default 1)")
     parser.add_argument(
         "--backend", choices=BACKENDS, default="local", help="local worker processes (default) or Ray tasks"
@@ -1521,7 +1611,9 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     start = time.perf_counter()
     figure_index = figure_episode(settings, episodes)
-    run_methods(keys, settings, out, episodes, figure_index, args.overwrite, args.jobs, args.backend, args.address)
+    run_methods(
+        keys, settings, out, episodes, figure_index, args.overwrite, args.jobs, args.backend, args.address, args.resume
+    )
     # the table covers every (row, seed) with a saved result, so runs of different --methods / --seeds add up
     rows = [summarize_row(runs) for key in settings.methods if (runs := saved_runs(out, key))]
     table = make_table(rows)

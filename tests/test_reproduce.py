@@ -181,6 +181,37 @@ def test_resume_skips_finished_runs(quick_run: tuple[Path, dict], capsys: pytest
     assert set(summary["results"]) == set(QUICK.methods)  # the table still covers every saved row
 
 
+def test_an_interrupted_run_resumes_from_its_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hiem_sb3.common.checkpoints import ResumableCheckpointCallback
+
+    def on_step(self: ResumableCheckpointCallback) -> bool:  # Ctrl-C in HIEM's run, past a checkpoint
+        if self.folder.parent.parent.name == "hiem" and self.num_timesteps >= 300:
+            raise KeyboardInterrupt
+        return True
+
+    out = tmp_path / "cut"
+    with monkeypatch.context() as m:
+        m.setattr(ResumableCheckpointCallback, "_on_step", on_step)
+        with pytest.raises(KeyboardInterrupt):
+            reproduce.run(["--quick", "--out", str(out), "--methods", "hiem"])
+    folder = out / "methods" / "hiem" / "seed0"
+    assert not (folder / "result.json").exists() and (out / "methods" / "h-dqn" / "seed0" / "result.json").exists()
+    saved = json.loads((folder / "checkpoints" / "latest.json").read_text())["num_timesteps"]
+    assert 200 <= saved < 300
+    capsys.readouterr()
+    reproduce.run(["--quick", "--out", str(out), "--methods", "hiem", "--resume"])
+    printed = capsys.readouterr().out
+    assert f"HIEM, seed 0: resumed at {saved} frames" in printed and "h-DQN, seed 0: result exists" in printed
+    result = json.loads((folder / "result.json").read_text())
+    assert result["timesteps"] >= QUICK.methods["hiem"].timesteps
+    assert result["init"]["from"] == "h-dqn"  # the stage record survives the checkpoint
+    frames = [point["timesteps"] for point in result["curve"]]
+    assert frames == sorted(frames) and frames[0] <= saved < frames[-1]  # the curve before the cut is kept
+    assert "proxy" in load(folder / "model.zip").frozen_parts  # type: ignore[attr-defined]
+
+
 def test_a_row_brings_its_stages_and_waits_for_them() -> None:
     assert reproduce.with_stages(["hiem"], LAPTOP) == ["proxy", "h-dqn", "hiem"]
     assert reproduce.with_stages(["dqn", "h-dqn"], LAPTOP) == ["dqn", "proxy", "h-dqn"]
@@ -287,7 +318,7 @@ def test_a_setting_added_since_a_folder_was_written_counts_as_its_default(tmp_pa
 
 def test_quick_on_a_local_ray_cluster_of_two(tmp_path: Path) -> None:
     """``--backend ray``: every (row, seed) a Ray task, stages before their rows, one merged table."""
-    pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'hiem[ray]'); CI does not install it")
+    pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'hiem[ray]'); the tests extra has it")
     summary = reproduce.run(
         ["--quick", "--out", str(tmp_path), "--backend", "ray", "--jobs", "2", "--methods", "random,h-dqn"]
     )

@@ -244,6 +244,7 @@ class HIEMReplayBuffer(ReplayBuffer):
 
     def _stack(self, frames: np.ndarray, env_indices: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
         envs = env_indices[:, None]
+        # uint8 goes to the device, then becomes float there (a quarter of the transfer on a GPU)
         seg = self.to_torch(self.frame_seg[frames, envs], copy=False).float().div_(255.0)  # (B, T, r, r, L)
         depth = self.to_torch(self.frame_depth[frames, envs], copy=False).float().div_(255.0)  # (B, T, r, r)
         return seg, depth
@@ -252,8 +253,12 @@ class HIEMReplayBuffer(ReplayBuffer):
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> HIEMReplayBufferSamples:
         envs = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
-        seg, depth = self._stack(self.obs_frames[batch_inds, envs], envs)
-        next_seg, next_depth = self._stack(self.next_obs_frames[batch_inds, envs], envs)
+        n = len(batch_inds)
+        # s and s' are gathered as one (2B, ...) tensor: the algorithms run the online net on both
+        # at once, and :func:`stacked_pair` gets that tensor back without a copy
+        frames = np.concatenate([self.obs_frames[batch_inds, envs], self.next_obs_frames[batch_inds, envs]])
+        seg_pair, depth_pair = self._stack(frames, np.concatenate([envs, envs]))
+        seg, next_seg, depth, next_depth = seg_pair[:n], seg_pair[n:], depth_pair[:n], depth_pair[n:]
         dones = self.dones[batch_inds, envs] * (1.0 - self.timeouts[batch_inds, envs])
 
         def f32(a: np.ndarray) -> th.Tensor:
@@ -279,6 +284,29 @@ class HIEMReplayBuffer(ReplayBuffer):
             next_valid=self.to_torch(self.next_valid[batch_inds, envs]),
             returns=f32(self.returns[batch_inds, envs]),
         )
+
+
+def stacked_pair(first: th.Tensor, second: th.Tensor) -> th.Tensor:
+    """``th.cat([first, second])``, without the copy where both are the halves of one tensor.
+
+    :class:`HIEMReplayBuffer` samples s and s' as the two halves of one tensor, so the online
+    network's joint pass over (s, s') reads it in place.
+
+    :param first: ``(B, ...)``
+    :param second: ``(B, ...)`` of the same shape
+    :return: ``(2B, ...)``
+    """
+    base = first._base
+    if (
+        base is not None
+        and second._base is base
+        and base.shape[0] == 2 * first.shape[0]
+        and base.shape[1:] == first.shape[1:]
+        and first.data_ptr() == base.data_ptr()
+        and second.data_ptr() == base[first.shape[0] :].data_ptr()
+    ):
+        return base
+    return th.cat([first, second])
 
 
 def stack_frames(history: Sequence[HIEMFrame]) -> HIEMFrame:

@@ -15,7 +15,7 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
 from hiem_envs.envs.object_search import auto_thresholds
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, stacked_pair
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
 from hiem_sb3.common.subgoals import (
@@ -902,8 +902,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         policy, batch = self.policy, data.subgoals.shape[0]
         zero = th.zeros((), device=self.device)
         features = policy.high.features(
-            th.cat([data.seg, data.next_seg]),
-            th.cat([data.depth, data.next_depth]),
+            stacked_pair(data.seg, data.next_seg),
+            stacked_pair(data.depth, data.next_depth),
             th.cat([data.target, data.target]),
         )
         q_both = policy.high.q_head(features)
