@@ -6,7 +6,7 @@ evaluated with :func:`hiem_sb3.evaluate` on fixed episodes (epsilon ``--eval-eps
 level, the authors' protocol), and one JSON line is printed and appended to ``--out``:
 frames, wall seconds, frames/s so far, success rate, SPL, average steps.
 
-    nohup python benchmarks/train_long.py --frames 5000000 --out /tmp/hiem_long.jsonl &
+    nohup python benchmarks/train_long.py --frames 5000000 --out /tmp/hiem_long.jsonl --plot /tmp/hiem_long.png &
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 from typing import Any
 
 import torch as th
@@ -21,6 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from hiem_sb3 import HIEM, evaluate, make_episodes, make_vec_env
 from hiem_sb3.common.replay_ratio import replay_ratio_kwargs
+from hiem_sb3.reproduce import plot_curves
 
 
 class CurveCallback(BaseCallback):
@@ -31,11 +33,24 @@ class CurveCallback(BaseCallback):
     :param episodes: the fixed evaluation episodes
     :param epsilon: evaluation exploration rate
     :param out: the JSON-lines file (None: print only)
+    :param plot: a PNG redrawn after each evaluation: SPL against frames and training wall time (None: none)
+    :param label: the curve's name in the plot
     """
 
-    def __init__(self, eval_env: Any, every: int, episodes: list[Any], epsilon: float, out: str | None) -> None:
+    def __init__(
+        self,
+        eval_env: Any,
+        every: int,
+        episodes: list[Any],
+        epsilon: float,
+        out: str | None,
+        plot: str | None = None,
+        label: str = "HIEM",
+    ) -> None:
         super().__init__()
         self.eval_env, self.every, self.episodes, self.epsilon, self.out = eval_env, every, episodes, epsilon, out
+        self.plot, self.label = plot, label
+        self.points: list[dict[str, Any]] = []
         self.next_eval = 0
         self.start = time.perf_counter()
         self.eval_seconds = 0.0
@@ -62,6 +77,9 @@ class CurveCallback(BaseCallback):
             "epsilon": getattr(self.model, "exploration_rate", None),
         }
         print(json.dumps(line), flush=True)
+        self.points.append({"timesteps": line["frames"], "wall_s": wall - self.eval_seconds, "spl": line["spl"]})
+        if self.plot:
+            plot_curves([{"label": self.label, "curve": self.points}], Path(self.plot))
         if self.out:
             with open(self.out, "a") as f:
                 f.write(json.dumps(line) + "\n")
@@ -73,7 +91,8 @@ class CurveCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        self._evaluate()
+        if not self.points or self.points[-1]["timesteps"] != self.num_timesteps:
+            self._evaluate()
 
 
 def main() -> None:
@@ -90,6 +109,7 @@ def main() -> None:
     parser.add_argument("--eval-epsilon", type=float, default=0.1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="JSON-lines file of the curve")
+    parser.add_argument("--plot", default=None, help="PNG of the curve, redrawn at each evaluation")
     args = parser.parse_args()
     th.set_num_threads(1)
     kwargs = {"scene": args.scene, "cache": "disk"}
@@ -108,7 +128,8 @@ def main() -> None:
     )
     print(json.dumps({"start": vars(args), "knobs": knobs}), flush=True)
     episodes = make_episodes(eval_env, args.eval_episodes, seed=1000)
-    callback = CurveCallback(eval_env, args.eval_every, episodes, args.eval_epsilon, args.out)
+    label = f"HIEM, {args.n_envs} envs, replay ratio {args.replay_ratio:g}, seed {args.seed}"
+    callback = CurveCallback(eval_env, args.eval_every, episodes, args.eval_epsilon, args.out, args.plot, label)
     start = time.perf_counter()
     model.learn(args.frames, callback=callback)
     print(json.dumps({"done_frames": int(model.num_timesteps), "wall_s": round(time.perf_counter() - start, 1)}))

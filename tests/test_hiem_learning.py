@@ -1,4 +1,4 @@
-"""Learning tests on the real ObjectSearch-v0 "studio" preset (small, each well under 3 minutes)."""
+"""Learning tests on the real ObjectSearch-v0 "studio" preset (small, each about a minute on 2 cores)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from hiem_sb3 import HIEM
+from hiem_sb3 import make_vec_env as hiem_make_vec_env
 from hiem_sb3.common.subgoals import label_shares
 
 hiem_envs = pytest.importorskip("hiem_envs")
@@ -93,7 +94,10 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
 
 
 def test_hiem_finds_one_studio_target() -> None:
-    env = make_vec_env(studio, n_envs=1, seed=0, env_kwargs={"targets": [TARGET]})
+    # 8 envs of the shared vector env, acted for in one batch, at a replay ratio of 16 (2 batches
+    # of 64 per step of 8 envs): half the updates of one env at train_freq=2, and half the time.
+    # Measured over seeds 0, 1, 2: SR 0.93, 1.00, 1.00 at epsilon 0.05; greedy 0.83, 0.93, 0.77
+    env = hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=0, env_kwargs={"scene": "studio", "targets": [TARGET]})
     eval_env = make_vec_env(studio, n_envs=1, seed=500, env_kwargs={"targets": [TARGET]})
     rng = np.random.default_rng(0)
     random_lengths = []
@@ -108,17 +112,18 @@ def test_hiem_finds_one_studio_target() -> None:
         "CnnPolicy",
         env,
         learning_starts=500,
-        train_freq=2,
+        train_freq=1,
+        gradient_steps=2,
         batch_size=64,
         target_update_interval=1000,
         exploration_fraction=0.3,
         alpha_fraction=0.5,
-        buffer_size=20_000,
+        buffer_size=20_000 // 8,  # per env
         learning_rate=1e-3,
         policy_kwargs={"net_arch": 128},
         seed=0,
     )
-    model.learn(15_000)
+    model.learn(16_000)
     assert model.alpha == 0.0  # acting with the extrinsic low level at the end
     # Evaluation protocol: epsilon-greedy with epsilon 0.05 at both levels (termination sampled
     # from beta), the evaluation protocol of the DQN paper (Mnih et al. 2015) that HIEM's learning
