@@ -79,7 +79,8 @@ class CurveCallback(BaseCallback):
         print(json.dumps(line), flush=True)
         self.points.append({"timesteps": line["frames"], "wall_s": wall - self.eval_seconds, "spl": line["spl"]})
         if self.plot:
-            plot_curves([{"label": self.label, "curve": self.points}], Path(self.plot))
+            title = f"evaluation SPL ({len(self.episodes)} episodes, epsilon {self.epsilon:g})"
+            plot_curves([{"label": self.label, "curve": self.points}], Path(self.plot), title)
         if self.out:
             with open(self.out, "a") as f:
                 f.write(json.dumps(line) + "\n")

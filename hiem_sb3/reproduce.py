@@ -1368,11 +1368,11 @@ _COLORS = [
 
 
 def _nice_max(value: float) -> float:
-    """The axis end: ``value`` rounded up to 1, 2 or 5 times a power of ten."""
+    """The axis end: ``value`` rounded up to 1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6 or 8 times a power of ten."""
     if value <= 0:
         return 1.0
     power = 10 ** math.floor(math.log10(value))
-    return next(m * power for m in (1, 2, 5, 10) if m * power >= value)
+    return next(m * power for m in (1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10) if m * power >= value)
 
 
 def _axis_label(value: float) -> str:
@@ -1382,12 +1382,15 @@ def _axis_label(value: float) -> str:
     return f"{value:g}"
 
 
-def plot_curves(results: Sequence[dict[str, Any]], path: Path) -> None:
+def plot_curves(
+    results: Sequence[dict[str, Any]], path: Path, title: str = "evaluation SPL (mean over seeds)"
+) -> None:
     """Evaluation SPL (mean over seeds) against training frames and against training wall time,
     side by side, one line per learned row (cv2 drawing, RGB PNG).
 
     :param results: the rows' summaries (:func:`summarize_row`), with their ``curve``
     :param path: the PNG to write
+    :param title: the y axis' title
     """
     from hiem_envs.viz import save_png
 
@@ -1426,7 +1429,7 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path) -> None:
             cv2.putText(img, text, (px(x, 0)[0] - tw // 2, y0 + 20), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         tw = cv2.getTextSize(x_title, font, 0.55, 1)[0][0]
         cv2.putText(img, x_title, ((x0 + x1 - tw) // 2, height - 15), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, "evaluation SPL (mean over seeds)", (x0 - 45, 30), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, title, (x0 - 45, 30), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
         for i, r in enumerate(learned):
             color = _COLORS[i % len(_COLORS)]
             points = [px((c[x_key] or 0.0) / x_scale, c["spl"] or 0.0) for c in r["curve"]]
