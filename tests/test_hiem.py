@@ -416,3 +416,35 @@ def test_high_level_features_feed_both_heads_and_option_critic() -> None:
     oc_frame, oc_shares = oc._frame(obs)  # type: ignore[arg-type]
     for mine, theirs in zip((*frame, shares), (*oc_frame, oc_shares), strict=True):
         np.testing.assert_array_equal(mine, theirs)
+
+
+def test_one_backward_gives_each_network_its_own_gradient() -> None:
+    """``train`` back-propagates the sum of the losses once: the same gradients as one backward per loss."""
+    model = small_model(variant="hiem")
+    model.learn(120)
+    data = model.replay_buffer.sample(16)
+    nets = {"high": ("high_loss", "termination_loss"), "low": ("low_loss",), "proxy": ("proxy_loss",)}
+
+    def grads(joint: bool) -> dict[str, th.Tensor]:
+        model.policy.zero_grad(set_to_none=True)
+        losses = model.compute_losses(data)
+        if joint:
+            th.stack(list(losses.values())).sum().backward()
+        else:
+            for keys in nets.values():
+                sum(losses[k] for k in keys).backward()  # type: ignore[union-attr]
+        return {n: p.grad.clone() for n, p in model.policy.named_parameters() if p.grad is not None}
+
+    separate, joint = grads(False), grads(True)
+    assert separate.keys() == joint.keys() and any(n.startswith("proxy.") for n in joint)
+    assert all(th.allclose(separate[n], joint[n], rtol=1e-6, atol=1e-8) for n in joint)
+
+
+def test_a_frozen_proxy_is_not_computed() -> None:
+    model = small_model(variant="hiem")
+    model.learn(120)
+    data = model.replay_buffer.sample(16)
+    assert "proxy_loss" in model.compute_losses(data)
+    for param in model.policy.proxy.parameters():
+        param.requires_grad_(False)
+    assert set(model.compute_losses(data)) == {"high_loss", "termination_loss", "low_loss"}

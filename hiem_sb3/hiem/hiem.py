@@ -854,8 +854,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
     # ----------------------------------------------------------------- learning
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        """Sample the replay buffer and update Q_h^e + termination, Q_l^e and Q_l^i."""
+        """Sample the replay buffer and update Q_h^e + termination, Q_l^e and Q_l^i (those not frozen)."""
         self.policy.set_training_mode(True)
+        zero = th.zeros((), device=self.device)
         self._update_learning_rate(self.policy.optimizers())
         logs: dict[str, list[float]] = {
             "high_loss": [],
@@ -873,32 +874,42 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                     losses["high_loss"] + losses["termination_loss"],
                 ),
                 (self.policy.optimizer_low, self.policy.low, losses["low_loss"]),
-                (self.policy.optimizer_proxy, self.policy.proxy, losses["proxy_loss"]),
+                (self.policy.optimizer_proxy, self.policy.proxy, losses.get("proxy_loss", zero)),
             ]
+            learning = [(optimizer, net, loss) for optimizer, net, loss in nets if loss.requires_grad]
             for optimizer, _net, _loss in nets:
                 optimizer.zero_grad()
-            for optimizer, net, loss in nets:
-                if loss.requires_grad:
-                    loss.backward()
-                    if net is self.policy.high and self.termination_update == "head":
-                        # the termination layer's gradient is clipped on its own (the authors')
-                        head = list(self.policy.high.term_head.parameters())
-                        ids = {id(p) for p in head}
-                        rest = [p for p in net.parameters() if id(p) not in ids]
-                        th.nn.utils.clip_grad_norm_(rest, self.max_grad_norm)
-                        th.nn.utils.clip_grad_norm_(head, self.max_grad_norm)
-                    else:
-                        th.nn.utils.clip_grad_norm_(net.parameters(), self.max_grad_norm)
-                    optimizer.step()
+            if learning:
+                # the three networks share no parameter, so one backward of the sum gives each its own gradient
+                th.stack([loss for _, _, loss in learning]).sum().backward()
+            for optimizer, net, _loss in learning:
+                if net is self.policy.high and self.termination_update == "head":
+                    # the termination layer's gradient is clipped on its own (the authors')
+                    head, rest = self._high_param_groups()
+                    th.nn.utils.clip_grad_norm_(rest, self.max_grad_norm)
+                    th.nn.utils.clip_grad_norm_(head, self.max_grad_norm)
+                else:
+                    th.nn.utils.clip_grad_norm_(net.parameters(), self.max_grad_norm)
+                optimizer.step()
             for key, value in losses.items():
                 logs[key].append(float(value.detach()))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in logs.items():
-            self.logger.record(f"train/{key}", float(np.mean(values)))
+            if values:  # a frozen proxy has no loss to log
+                self.logger.record(f"train/{key}", float(np.mean(values)))
+
+    def _high_param_groups(self) -> tuple[list[th.nn.Parameter], list[th.nn.Parameter]]:
+        """The high level's parameters: the termination head's, and the rest."""
+        head = list(self.policy.high.term_head.parameters())
+        ids = {id(p) for p in head}
+        return head, [p for p in self.policy.high.parameters() if id(p) not in ids]
 
     def compute_losses(self, data: Any) -> dict[str, th.Tensor]:
-        """The four losses of equations (3)-(6) on a batch (:class:`HIEMReplayBufferSamples`)."""
+        """The four losses of equations (3)-(6) on a batch (:class:`HIEMReplayBufferSamples`).
+
+        A frozen proxy (:meth:`init_from` with ``freeze``) gets no ``"proxy_loss"``: it is not computed.
+        """
         policy, batch = self.policy, data.subgoals.shape[0]
         zero = th.zeros((), device=self.device)
         features = policy.high.features(
@@ -967,6 +978,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 losses["low_loss"] = ((q_low - target_r) ** 2 * is_object).sum() / is_object.sum().clamp(min=1.0)
         else:
             losses["low_loss"] = zero
+        if not any(p.requires_grad for p in policy.proxy.parameters()):
+            return losses  # a frozen proxy (staged training): nothing to compute
         if self.trains_proxy and is_object.sum() > 0:
             next_channel = policy.subgoal_channel(data.next_seg, data.subgoals)
             with th.no_grad():
