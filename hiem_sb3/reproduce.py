@@ -1382,9 +1382,7 @@ def _axis_label(value: float) -> str:
     return f"{value:g}"
 
 
-def plot_curves(
-    results: Sequence[dict[str, Any]], path: Path, title: str = "evaluation SPL (mean over seeds)"
-) -> None:
+def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "evaluation SPL (mean over seeds)") -> None:
     """Evaluation SPL (mean over seeds) against training frames and against training wall time,
     side by side, one line per learned row (cv2 drawing, RGB PNG).
 
