@@ -1540,6 +1540,8 @@ def choose_settings(args: argparse.Namespace) -> Settings:
 
     :param args: :func:`parse_args`'s result
     """
+    if args.resume and args.overwrite:
+        raise SystemExit("pass --resume (continue interrupted runs) or --overwrite (redo every run), not both")
     if args.quick and args.budget not in (None, "quick"):
         raise SystemExit(f"--quick is --budget quick; it contradicts --budget {args.budget}")
     settings = BUDGETS["quick" if args.quick else args.budget or "laptop"]

@@ -286,6 +286,8 @@ def test_bad_command_lines_are_refused(tmp_path: Path, quick_run: tuple[Path, di
             reproduce.run(["--quick", "--seeds", seeds, "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="not both"):
         reproduce.run(["--quick", "--seeds", "0", "--seed", "1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--resume .* or --overwrite .*, not both"):
+        reproduce.run(["--quick", "--resume", "--overwrite", "--out", str(tmp_path)])
     out, _ = quick_run
     with pytest.raises(SystemExit, match="other settings"):
         reproduce.run(["--quick", "--out", str(out), "--episodes", "5", "--methods", "random"])
