@@ -1128,7 +1128,8 @@ def run_methods(
         ``backend="ray"`` and no ``address``, the CPUs of the local Ray cluster
     :param backend: ``"local"`` (worker processes of this machine) or ``"ray"`` (:func:`run_on_ray`)
     :param address: with ``backend="ray"``, the cluster to join (None: start a local one)
-    :param resume: runs interrupted in training continue from their last checkpoint
+    :param resume: runs interrupted in training by an earlier command continue from their last
+        checkpoint (else their checkpoints are removed first)
     """
     if jobs < 1:
         raise SystemExit(f"--jobs must be at least 1, got {jobs}")
@@ -1142,8 +1143,13 @@ def run_methods(
     priority = {t: (0 if t in needed else 1 if t in depends else 2, keys.index(t[0]), t[1]) for t in tasks}
     tasks.sort(key=priority.__getitem__)
 
+    if not resume:  # runs start afresh: drop what earlier commands left, so that only this one's checkpoints count
+        for key, seed in tasks:
+            shutil.rmtree(method_folder(out, key, seed) / CHECKPOINTS, ignore_errors=True)
+
     def job(task: tuple[str, int]) -> tuple[Any, ...]:
-        return (task[0], settings, out, episodes, figure_index, overwrite, task[1], resume)
+        # every run resumes from a checkpoint of its own: a Ray retry of a crashed run goes on from there
+        return (task[0], settings, out, episodes, figure_index, overwrite, task[1], True)
 
     if backend == "ray":
         return run_on_ray(tasks, depends, job, jobs, keys, address)
@@ -1193,8 +1199,9 @@ def run_on_ray(
 
     ``ray.init()`` starts a local cluster of ``jobs`` CPUs unless ``address`` names one to join
     (there ``--out`` must be a folder every node sees). A task takes one CPU; Ray retries a failed
-    one :data:`RAY_RETRIES` times. Runs that still fail, and the runs waiting on them, are reported
-    together at the end; the results of the others are saved in their folders all the same.
+    one :data:`RAY_RETRIES` times, from the run's last checkpoint. Runs that still fail, and the
+    runs waiting on them, are reported together at the end; the results of the others are saved
+    in their folders all the same.
 
     :param tasks: the (row, seed) runs
     :param depends: run -> the stage run it starts from
