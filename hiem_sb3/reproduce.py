@@ -35,9 +35,8 @@ other learned row gets the HIEM stage's budget.
   rows) 300,000 episodes; training stops on the episode count (frames capped at 500 per episode),
   with their schedules (alpha and epsilon over 10,000 episodes), learning rate 1e-4 and target
   copies every 100,000 frames.
-- ``laptop`` (default): the largest budget whose whole table (every row, 3 seeds, ``--jobs 2``)
-  fits in about 2 hours on 2 cores: see :data:`LAPTOP` for the frames, episodes and the throughput
-  it rests on.
+- ``laptop`` (default): the whole table (every row, 3 seeds, ``--jobs 2``) in about 35 minutes
+  on 2 cores: see :data:`LAPTOP` for the frames, episodes and the measured times.
 - ``quick`` (``--quick``): the CI smoke test: the studio, 400 frames per row, 4 envs, one seed,
   the staged pipeline end to end.
 
@@ -282,17 +281,15 @@ def _rows(frames: int, episodes: int = 0) -> dict[str, MethodSpec]:
     }
 
 
-#: The laptop budget: the whole table (every row, 3 seeds) in about 2 hours on 2 cores with
+#: The laptop budget: the whole table (every row, 3 seeds) in well under 2 hours on 2 cores with
 #: ``--jobs 2``. The HIEM stage and every other learned row get 450,000 frames, h-DQN 300,000
 #: and the proxy stage 150,000: 26 x 450k = 11.7M frames over 3 seeds. An apartment episode
 #: lasts ~400 frames while SR is low (500 on a failure), so that is ~1,100 episodes per row
 #: (h-DQN ~750, proxy ~375), and alpha and epsilon decay over 500 episodes after 100 at alpha 1.
-#: The estimate rests on frames per CPU second of one process (64 envs, replay ratio 0.64, one
-#: torch thread; measured on the shared 2-core VM): HIEM ~1,650 (issue 10's benchmark: 1.7k),
-#: DQN with its 4-frame history ~900, A2C (64 envs, 4-frame history) ~500. Training is then
-#: ~9,800 core-seconds, the evaluations (3 protocols x 100 episodes, ~60 s a run, and 5 curve
-#: points of 50 episodes) ~3,100 and the env builds ~300: ~13,200 core-seconds, ~1 h 50 min on
-#: two cores, about 2 h with the predicted-perception row's extra work and the last run's idle core.
+#: Measured: every row but the predicted-perception one took 33 minutes of wall time (2-core VM,
+#: also running other jobs); per run, 65-120 s of training for the HIEM family, 180-250 s for
+#: DQN, OC and A2C. The budget was sized by an estimate from slower code (HIEM at ~1,650 frames/s;
+#: it now trains at 4-7k): the 2 hours would now hold about 3 times the frames.
 LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 
 #: The paper's budget: the authors' episode counts (proxy 100k, h-DQN 200k, HIEM 300k episodes;
@@ -1503,7 +1500,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--budget",
         choices=list(BUDGETS),
         default=None,
-        help="quick (CI smoke test), laptop (the table, 3 seeds, in ~2 h on 2 cores; default) or paper "
+        help="quick (CI smoke test), laptop (the table, 3 seeds, in ~35 min on 2 cores; default) or paper "
         "(the authors' episode counts)",
     )
     parser.add_argument("--quick", action="store_true", help="alias of --budget quick")
