@@ -448,3 +448,24 @@ def test_a_frozen_proxy_is_not_computed() -> None:
     for param in model.policy.proxy.parameters():
         param.requires_grad_(False)
     assert set(model.compute_losses(data)) == {"high_loss", "termination_loss", "low_loss"}
+
+
+def test_shared_history_gives_the_losses_of_separate_histories() -> None:
+    """The buffer's s and s' are views of one (B, T + 1) stack; the losses equal those of copies."""
+    from hiem_sb3.common.buffers import shared_history
+
+    model = small_model(variant="hiem")
+    model.learn(120)
+    data = model.replay_buffer.sample(16)
+    both = shared_history(data.seg, data.next_seg)
+    assert both is not None and both.shape[1] == data.seg.shape[1] + 1
+    th.testing.assert_close(data.seg[:, 1:], data.next_seg[:, :-1])  # s' is s shifted by a frame
+    copies = data._replace(seg=data.seg.clone(), next_seg=data.next_seg.clone())
+    assert shared_history(copies.seg, copies.next_seg) is None
+    th.manual_seed(0)
+    shared = model.compute_losses(data)
+    th.manual_seed(0)
+    separate = model.compute_losses(copies)
+    assert shared.keys() == separate.keys()
+    for key in shared:
+        th.testing.assert_close(shared[key], separate[key], rtol=1e-5, atol=1e-7)

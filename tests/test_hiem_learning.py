@@ -65,9 +65,11 @@ def approach_rate(model: HIEM, use_proxy: bool, n_starts: int = 150, seed: int =
 
 
 def test_proxy_learns_to_approach_visible_objects() -> None:
+    # 8 shared envs at a replay ratio of 16. Measured over seeds 0, 1, 2: approach rate 0.58, 0.64,
+    # 0.69 against random's 0.47 (one env at train_freq=2 and a learning rate of 1e-3 gave 0.41-0.58)
     model = HIEM(
         "CnnPolicy",
-        studio(),
+        hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=0, env_kwargs={"scene": "studio"}),
         variant="hiem-low",  # the proxy acts all the time
         # the earlier option ends and proxy exploration (issue 11): with the authors' defaults
         # (options end on 4-frame invalidity, the proxy terminal only on reach, epsilon 0.1 for the
@@ -77,17 +79,18 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
         high_exploration_rate=None,
         proxy_exploration_rate=None,
         learning_starts=500,
-        train_freq=2,
+        train_freq=1,
+        gradient_steps=2,
         batch_size=64,
-        target_update_interval=500,
+        target_update_interval=1000,
         exploration_fraction=0.3,
-        buffer_size=10_000,
-        learning_rate=1e-3,
+        buffer_size=10_000 // 8,  # per env
+        learning_rate=5e-4,
         policy_kwargs={"net_arch": 64},
         seed=0,
     )
     random_rate = approach_rate(model, use_proxy=False)
-    model.learn(10_000)
+    model.learn(16_000)
     proxy_rate = approach_rate(model, use_proxy=True)
     print(f"approach rate in 25 steps: random {random_rate:.2f}, proxy {proxy_rate:.2f}")
     assert proxy_rate >= random_rate + 0.1
@@ -96,7 +99,9 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
 def test_hiem_finds_one_studio_target() -> None:
     # 8 envs of the shared vector env, acted for in one batch, at a replay ratio of 16 (2 batches
     # of 64 per step of 8 envs): half the updates of one env at train_freq=2, and half the time.
-    # Measured over seeds 0, 1, 2: SR 0.93, 1.00, 1.00 at epsilon 0.05; greedy 0.83, 0.93, 0.77
+    # Measured over seeds 0, 1, 2 (on 30 episodes of another evaluation env): SR 0.97, 0.93, 1.00 at
+    # epsilon 0.05, mean length 34, 61, 51; greedy 0.87, 0.73, 0.77 (at a learning rate of 1e-3 the
+    # seeds spread from 0.73 to 1.00)
     env = hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=0, env_kwargs={"scene": "studio", "targets": [TARGET]})
     eval_env = make_vec_env(studio, n_envs=1, seed=500, env_kwargs={"targets": [TARGET]})
     rng = np.random.default_rng(0)
@@ -119,7 +124,7 @@ def test_hiem_finds_one_studio_target() -> None:
         exploration_fraction=0.3,
         alpha_fraction=0.5,
         buffer_size=20_000 // 8,  # per env
-        learning_rate=1e-3,
+        learning_rate=5e-4,
         policy_kwargs={"net_arch": 128},
         seed=0,
     )

@@ -253,12 +253,12 @@ class HIEMReplayBuffer(ReplayBuffer):
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> HIEMReplayBufferSamples:
         envs = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
-        n = len(batch_inds)
-        # s and s' are gathered as one (2B, ...) tensor: the algorithms run the online net on both
-        # at once, and :func:`stacked_pair` gets that tensor back without a copy
-        frames = np.concatenate([self.obs_frames[batch_inds, envs], self.next_obs_frames[batch_inds, envs]])
-        seg_pair, depth_pair = self._stack(frames, np.concatenate([envs, envs]))
-        seg, next_seg, depth, next_depth = seg_pair[:n], seg_pair[n:], depth_pair[:n], depth_pair[n:]
+        # s' is s's history shifted by one frame (``add``), so the T + 1 frames of s and s' are
+        # gathered once, as (B, T + 1, ...): s and s' are views of it, which :func:`shared_history`
+        # gets back, and each frame is converted (and reduced by the high level) once, not twice
+        frames = np.concatenate([self.obs_frames[batch_inds, envs], self.next_obs_frames[batch_inds, envs][:, -1:]], 1)
+        seg_both, depth_both = self._stack(frames, envs)
+        seg, next_seg, depth, next_depth = seg_both[:, :-1], seg_both[:, 1:], depth_both[:, :-1], depth_both[:, 1:]
         dones = self.dones[batch_inds, envs] * (1.0 - self.timeouts[batch_inds, envs])
 
         def f32(a: np.ndarray) -> th.Tensor:
@@ -286,27 +286,28 @@ class HIEMReplayBuffer(ReplayBuffer):
         )
 
 
-def stacked_pair(first: th.Tensor, second: th.Tensor) -> th.Tensor:
-    """``th.cat([first, second])``, without the copy where both are the halves of one tensor.
+def shared_history(seg: th.Tensor, next_seg: th.Tensor) -> th.Tensor | None:
+    """The ``(B, T + 1, ...)`` frames that s and s' are views of, as :class:`HIEMReplayBuffer` samples them.
 
-    :class:`HIEMReplayBuffer` samples s and s' as the two halves of one tensor, so the online
-    network's joint pass over (s, s') reads it in place.
-
-    :param first: ``(B, ...)``
-    :param second: ``(B, ...)`` of the same shape
-    :return: ``(2B, ...)``
+    :param seg: s's history ``(B, T, ...)``
+    :param next_seg: s''s history ``(B, T, ...)``
+    :return: the shared frames, or None where ``seg`` and ``next_seg`` are not views of one such tensor
     """
-    base = first._base
+    base = seg._base
     if (
-        base is not None
-        and second._base is base
-        and base.shape[0] == 2 * first.shape[0]
-        and base.shape[1:] == first.shape[1:]
-        and first.data_ptr() == base.data_ptr()
-        and second.data_ptr() == base[first.shape[0] :].data_ptr()
+        base is None
+        or next_seg._base is not base
+        or base.dim() != seg.dim()
+        or base.shape[0] != seg.shape[0]
+        or base.shape[1] != seg.shape[1] + 1
+        or base.shape[2:] != seg.shape[2:]
+        or seg.data_ptr() != base.data_ptr()
+        or next_seg.data_ptr() != base[:, 1:].data_ptr()
+        or seg.stride() != base.stride()
+        or next_seg.stride() != base.stride()
     ):
-        return base
-    return th.cat([first, second])
+        return None
+    return base
 
 
 def stack_frames(history: Sequence[HIEMFrame]) -> HIEMFrame:

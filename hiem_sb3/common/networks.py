@@ -59,12 +59,31 @@ class HighLevelNetwork(nn.Module):
         :param target: target label ids ``(B,)``
         :return: ``(B, hidden)``
         """
-        batch = seg.shape[0]
-        reduced = self.reduce(seg).reshape(batch, -1)  # (B, T, r, r, L) -> (B, T*r*r)
+        return self.fuse(self.reduce_maps(seg), depth, target)
+
+    def reduce_maps(self, seg: th.Tensor) -> th.Tensor:
+        """The 1x1 convolution over the label channels: ``(B, T, r, r, L)`` -> ``(B, T, r, r)``.
+
+        It acts on each frame alone, so a batch of overlapping histories can share it (see
+        :meth:`fuse`).
+
+        :param seg: stacked per-label maps in [0, 1] (channels last)
+        """
+        reduced: th.Tensor = self.reduce(seg).squeeze(-1)
+        return reduced
+
+    def fuse(self, maps: th.Tensor, depth: th.Tensor, target: th.Tensor) -> th.Tensor:
+        """:meth:`features` from the reduced maps of :meth:`reduce_maps`.
+
+        :param maps: reduced segmentation maps ``(B, T, r, r)``
+        :param depth: stacked depth maps ``(B, T, r, r)`` in [0, 1]
+        :param target: target label ids ``(B,)``
+        :return: ``(B, hidden)``
+        """
         one_hot = nn.functional.one_hot(target.long(), self.n_labels).float()
         joint = th.cat(
             [
-                self.seg_fc(reduced),
+                self.seg_fc(maps.flatten(1)),
                 self.depth_fc(depth.flatten(1)),
                 self.target_fc(one_hot),
             ],
@@ -79,8 +98,11 @@ class HighLevelNetwork(nn.Module):
 
     def forward(self, seg: th.Tensor, depth: th.Tensor, target: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """:return: Q-values ``(B, G)`` and termination probabilities ``(B, G)``"""
-        fused = self.features(seg, depth, target)
-        return self.q_head(fused), self.termination(fused)
+        return self.heads(self.features(seg, depth, target))
+
+    def heads(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Q-values and termination probabilities ``(B, G)`` from :meth:`features`."""
+        return self.q_head(features), self.termination(features)
 
 
 class LowLevelNetwork(nn.Module):

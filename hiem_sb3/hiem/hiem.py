@@ -15,7 +15,7 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
 from hiem_envs.envs.object_search import auto_thresholds
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, stacked_pair
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, shared_history
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
 from hiem_sb3.common.subgoals import (
@@ -912,15 +912,29 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         """
         policy, batch = self.policy, data.subgoals.shape[0]
         zero = th.zeros((), device=self.device)
-        features = policy.high.features(
-            stacked_pair(data.seg, data.next_seg),
-            stacked_pair(data.depth, data.next_depth),
-            th.cat([data.target, data.target]),
+        both = shared_history(data.seg, data.next_seg)
+        if both is not None:  # the buffer's s and s' share T - 1 frames: reduce each frame once
+            maps = policy.high.reduce_maps(both)
+            with th.no_grad():
+                maps_target = policy.high_target.reduce_maps(both)[:, 1:]
+            maps_pair = th.cat([maps[:, :-1], maps[:, 1:]])
+            channels = policy.subgoal_channel(both, data.subgoals)
+            channel, next_channel = channels[:, :-1], channels[:, 1:]
+        else:
+            maps_pair = policy.high.reduce_maps(th.cat([data.seg, data.next_seg]))
+            with th.no_grad():
+                maps_target = policy.high_target.reduce_maps(data.next_seg)
+            channel = policy.subgoal_channel(data.seg, data.subgoals)
+            next_channel = policy.subgoal_channel(data.next_seg, data.subgoals)
+        features = policy.high.fuse(
+            maps_pair, th.cat([data.depth, data.next_depth]), th.cat([data.target, data.target])
         )
         q_both = policy.high.q_head(features)
         q, q_next = q_both[:batch], q_both[batch:]
         with th.no_grad():
-            q_next_target, beta_next_target = policy.high_target(data.next_seg, data.next_depth, data.target)
+            q_next_target, beta_next_target = policy.high_target.heads(
+                policy.high_target.fuse(maps_target, data.next_depth, data.target)
+            )
         if not self.use_termination:
             beta_next = beta_u = th.zeros_like(q_next)
         else:
@@ -967,7 +981,6 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             )
         else:
             losses["termination_loss"] = zero
-        channel = policy.subgoal_channel(data.seg, data.subgoals)
         actions = data.actions.unsqueeze(1)
         is_object = (data.subgoals != self.random_subgoal).float()
         if self.trains_low:
@@ -981,7 +994,6 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         if not any(p.requires_grad for p in policy.proxy.parameters()):
             return losses  # a frozen proxy (staged training): nothing to compute
         if self.trains_proxy and is_object.sum() > 0:
-            next_channel = policy.subgoal_channel(data.next_seg, data.subgoals)
             with th.no_grad():
                 best = policy.proxy(next_channel, data.next_depth).argmax(dim=1, keepdim=True)
                 q_next_proxy = policy.proxy_target(next_channel, data.next_depth).gather(1, best).squeeze(1)

@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, stacked_pair
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.networks import check_object_search_space
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
@@ -489,8 +489,8 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
         """Termination and intra-option policy losses on on-policy transitions."""
         batch = data.options.shape[0]
         q_both, beta_both, logits_both = self.policy.net(
-            stacked_pair(data.seg, data.next_seg),
-            stacked_pair(data.depth, data.next_depth),
+            th.cat([data.seg, data.next_seg]),
+            th.cat([data.depth, data.next_depth]),
             th.cat([data.target, data.target]),
         )
         q, logits = q_both[:batch], logits_both[:batch]
