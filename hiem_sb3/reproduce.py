@@ -1509,6 +1509,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--seeds", default=None, help="comma-separated seeds (default 0,1,2; quick: 0)")
     parser.add_argument("--seed", type=int, default=None, help="one seed (as --seeds N)")
     parser.add_argument("--episodes", type=int, default=None, help="number of fixed evaluation episodes")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="the HIEM stage's frame budget, and every other learned row's (the proxy stage gets 1/3 of it, h-DQN "
+        "2/3; learning-curve points every 1/5 of it); default: the budget's",
+    )
     parser.add_argument("--overwrite", action="store_true", help="redo methods whose results exist")
     parser.add_argument(
         "--resume",
@@ -1557,6 +1564,12 @@ def choose_settings(args: argparse.Namespace) -> Settings:
         settings = replace(settings, seeds=parse_seeds(str(args.seed)))
     if args.episodes is not None:
         settings = replace(settings, n_eval_episodes=args.episodes)
+    if args.frames is not None:
+        if args.frames < 3:
+            raise SystemExit(f"--frames must be at least 3 (a third goes to the proxy stage), got {args.frames}")
+        if settings.budget == "paper":
+            raise SystemExit("--frames sets a frame budget; --budget paper counts episodes")
+        settings = replace(settings, methods=_rows(args.frames), eval_freq=max(args.frames // 5, 1))
     return settings
 
 

@@ -212,6 +212,15 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(
     assert "proxy" in load(folder / "model.zip").frozen_parts  # type: ignore[attr-defined]
 
 
+def test_frames_scales_every_learned_row_and_the_stages() -> None:
+    settings = reproduce.choose_settings(reproduce.parse_args(["--frames", "1350000"]))
+    assert settings.budget == "laptop" and settings.eval_freq == 270_000
+    spans = {k: m.timesteps for k, m in settings.methods.items()}
+    assert spans["proxy"] == 450_000 and spans["h-dqn"] == 900_000
+    assert all(spans[k] == 1_350_000 for k in ("a2c", "dqn", "oc", *HIEM_FAMILY))
+    assert spans["oracle"] == spans["random"] == 0
+
+
 def test_a_row_brings_its_stages_and_waits_for_them() -> None:
     assert reproduce.with_stages(["hiem"], LAPTOP) == ["proxy", "h-dqn", "hiem"]
     assert reproduce.with_stages(["dqn", "h-dqn"], LAPTOP) == ["dqn", "proxy", "h-dqn"]
@@ -286,6 +295,10 @@ def test_bad_command_lines_are_refused(tmp_path: Path, quick_run: tuple[Path, di
             reproduce.run(["--quick", "--seeds", seeds, "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="not both"):
         reproduce.run(["--quick", "--seeds", "0", "--seed", "1", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--frames must be at least 3"):
+        reproduce.run(["--quick", "--frames", "0", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--budget paper counts episodes"):
+        reproduce.run(["--budget", "paper", "--frames", "1000", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="--resume .* or --overwrite .*, not both"):
         reproduce.run(["--quick", "--resume", "--overwrite", "--out", str(tmp_path)])
     out, _ = quick_run
