@@ -297,7 +297,7 @@ LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 #: capped at 500 per episode), and their schedules (alpha and epsilon over 10,000 episodes),
 #: learning rate 1e-4 and target copies every 100,000 frames. At ~400 frames per episode that is
 #: ~1.2e8 frames for the HIEM stage alone: about 5 hours per run at HIEM's 7k frames/s on one
-#: core, so the whole table (26 runs, the slower DQN and A2C among them) takes a week or more on 2 cores.
+#: core, so the whole table (26 runs, the slower A2C among them) takes several days on 2 cores.
 PAPER = replace(
     LAPTOP,
     budget="paper",
