@@ -64,6 +64,8 @@ from hiem_sb3.common.checkpoints import (
     ResumableCheckpointCallback,
     latest_checkpoint,
     restore_checkpoint,
+    rng_state,
+    set_rng_state,
 )
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
@@ -767,8 +769,10 @@ __all__ = [
     "parse_frames",
     "parse_key_values",
     "resolve_config",
+    "rng_state",
     "run",
     "safe_eval",
+    "set_rng_state",
 ]
 
 if __name__ == "__main__":  # pragma: no cover
