@@ -1000,8 +1000,10 @@ def run_method(
             model = type(model).load(checkpoint / "model.zip", env=train_env, device=model.device)
             start_frames = restore_checkpoint(model, train_env, eval_cb, checkpoint, who="hiem-reproduce")
             init = eval_cb.set_extra_state(checkpoint_extra(checkpoint))
-            # the replay buffer is not checkpointed: it refills before the updates go on
-            model.learning_starts = start_frames + int(getattr(model, "learning_starts", 0))
+            # the replay buffer is not checkpointed: it refills before the updates go on (counted from
+            # the settings, not the loaded model, whose value an earlier resume has already moved)
+            if hasattr(model, "learning_starts"):
+                model.learning_starts = start_frames + settings.learning_starts
             print(f"{spec.label}, seed {seed}: resumed at {start_frames} frames ({checkpoint})", flush=True)
         progress = ProgressCallback(f"{spec.label}, seed {seed}", spec.timesteps, settings.progress_freq, eval_cb)
         callbacks: list[BaseCallback] = [eval_cb, progress]

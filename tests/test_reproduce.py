@@ -209,7 +209,9 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(
     assert result["init"]["from"] == "h-dqn"  # the stage record survives the checkpoint
     frames = [point["timesteps"] for point in result["curve"]]
     assert frames == sorted(frames) and frames[0] <= saved < frames[-1]  # the curve before the cut is kept
-    assert "proxy" in load(folder / "model.zip").frozen_parts  # type: ignore[attr-defined]
+    resumed = load(folder / "model.zip")
+    assert "proxy" in resumed.frozen_parts  # type: ignore[attr-defined]
+    assert resumed.learning_starts == saved + QUICK.learning_starts  # type: ignore[attr-defined]
 
 
 def test_frames_scales_every_learned_row_and_the_stages() -> None:
