@@ -70,6 +70,7 @@ from hiem_sb3.common.checkpoints import (
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.metrics import METRIC_KEYS
+from hiem_sb3.common.optim import FlatRMSprop
 
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 HIEM_VARIANTS = ("hiem", "hiem-proxy", "hiem-low", "hiem-term", "h-dqn")
@@ -86,6 +87,7 @@ OWN_ARGUMENTS = ("policy", "env", "seed", "verbose", "tensorboard_log", "device"
 SAFE_NAMES: dict[str, Any] = {
     "dict": dict,
     "RMSprop": th.optim.RMSprop,
+    "FlatRMSprop": FlatRMSprop,
     "Adam": th.optim.Adam,
     "AdamW": th.optim.AdamW,
     "SGD": th.optim.SGD,

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
+
 import numpy as np
+import torch
 from gymnasium import spaces
 
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead
 
 N_LABELS, RES, N_SUBGOALS = 41, 10, 37
 
@@ -126,3 +129,42 @@ def test_observed_returns_are_written_when_an_episode_ends() -> None:
     np.testing.assert_array_equal(buffer.returns[8:11], 0.0)
     batch = buffer.sample(64)
     assert batch.returns.shape == (64,) and float(batch.returns.max()) <= 1.0
+
+
+def test_sample_ahead_draws_the_batches_of_a_loop() -> None:
+    buffer = HIEMReplayBuffer(100, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS)
+    fill(buffer, [2, 6, 1, 9])
+    for n_batches in (0, 1, 5):
+        np.random.seed(3)
+        looped = [buffer.sample(8) for _ in range(n_batches)]
+        after_loop = np.random.rand()
+        np.random.seed(3)
+        ahead = list(sample_ahead(buffer, n_batches, 8))
+        # no batch is drawn past the last one: the generator ends where the loop's did
+        assert np.random.rand() == after_loop
+        assert len(ahead) == n_batches
+        for a, b in zip(looped, ahead, strict=True):
+            for key, value in a._asdict().items():
+                assert torch.equal(value, getattr(b, key)), key
+
+
+def _sample_in_child(queue: mp.Queue) -> None:  # type: ignore[type-arg]
+    buffer = HIEMReplayBuffer(50, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS)
+    fill(buffer, [3, 4])
+    queue.put(len(list(sample_ahead(buffer, 3, 4))))
+
+
+def test_sample_ahead_works_in_a_forked_child_after_the_parent_used_it() -> None:
+    buffer = HIEMReplayBuffer(50, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS)
+    fill(buffer, [3, 4])
+    assert len(list(sample_ahead(buffer, 3, 4))) == 3  # the parent's sampling thread exists now
+    context = mp.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_sample_in_child, args=(queue,))
+    child.start()
+    child.join(timeout=60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive, "sample_ahead hung in a forked child (the parent's thread is not there)"
+    assert queue.get(timeout=5) == 3

@@ -7,8 +7,10 @@ So a transition costs one frame (two at an episode's start), not ``2 * history``
 
 from __future__ import annotations
 
+import os
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -308,6 +310,45 @@ def shared_history(seg: th.Tensor, next_seg: th.Tensor) -> th.Tensor | None:
     ):
         return None
     return base
+
+
+_sampler: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _sampler_thread() -> ThreadPoolExecutor:
+    """The process's replay-sampling thread (a fresh one in a forked child, where the parent's is gone)."""
+    global _sampler
+    if _sampler is None or _sampler[0] != os.getpid():
+        _sampler = (os.getpid(), ThreadPoolExecutor(max_workers=1, thread_name_prefix="hiem-replay-sampler"))
+    return _sampler[1]
+
+
+def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int) -> Iterator[Any]:
+    """``n_batches`` calls of ``buffer.sample(batch_size)``, each drawn on a worker thread while the
+    caller trains on the one before.
+
+    The gather and the uint8-to-float conversion of a batch release the GIL, so on a second core
+    they cost the update next to nothing. The draws are the same, in the same order, as
+    ``n_batches`` calls in a loop: only the sampling thread draws from NumPy's global generator
+    meanwhile, and no batch is drawn past the last (so the generator's state after the loop is
+    that of the loop's). The buffer must not change while the batches are consumed, as it does not
+    inside an SB3 ``train`` call.
+
+    :param buffer: the replay buffer
+    :param n_batches: number of batches (gradient steps)
+    :param batch_size: transitions per batch
+    """
+    if n_batches <= 1:  # nothing to overlap
+        for _ in range(n_batches):
+            yield buffer.sample(batch_size)
+        return
+    pool = _sampler_thread()
+    future = pool.submit(buffer.sample, batch_size)
+    for k in range(n_batches):
+        batch = future.result()
+        if k + 1 < n_batches:
+            future = pool.submit(buffer.sample, batch_size)
+        yield batch
 
 
 def stack_frames(history: Sequence[HIEMFrame]) -> HIEMFrame:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from copy import deepcopy
 from typing import Any, TypeVar
 
 import numpy as np
@@ -292,11 +291,13 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         :param dones: per env, whether its episode ended
         :param infos: the VecEnv's infos
         """
-        next_obs = deepcopy(new_obs)
-        for i, done in enumerate(dones):
-            if done and infos[i].get("terminal_observation") is not None:
-                for key in next_obs:
-                    next_obs[key][i] = infos[i]["terminal_observation"][key]
+        ended = [i for i in np.flatnonzero(dones) if infos[i].get("terminal_observation") is not None]
+        if not ended:
+            return new_obs  # read only: no copy needed
+        next_obs = {key: np.array(value, copy=True) for key, value in new_obs.items()}
+        for i in ended:
+            for key in next_obs:
+                next_obs[key][i] = infos[i]["terminal_observation"][key]
         return next_obs
 
     @staticmethod

@@ -15,9 +15,10 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
 from hiem_envs.envs.object_search import auto_thresholds
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, shared_history
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
+from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
     intrinsic_reward,
@@ -864,8 +865,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             "low_loss": [],
             "proxy_loss": [],
         }
-        for _ in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size)
+        for data in sample_ahead(self.replay_buffer, gradient_steps, batch_size):
             losses = self.compute_losses(data)
             nets = [
                 (
@@ -886,10 +886,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 if net is self.policy.high and self.termination_update == "head":
                     # the termination layer's gradient is clipped on its own (the authors')
                     head, rest = self._high_param_groups()
-                    th.nn.utils.clip_grad_norm_(rest, self.max_grad_norm)
-                    th.nn.utils.clip_grad_norm_(head, self.max_grad_norm)
+                    clip_grad_norm_(rest, self.max_grad_norm)
+                    clip_grad_norm_(head, self.max_grad_norm)
                 else:
-                    th.nn.utils.clip_grad_norm_(net.parameters(), self.max_grad_norm)
+                    clip_grad_norm_(net.parameters(), self.max_grad_norm)
                 optimizer.step()
             for key, value in losses.items():
                 logs[key].append(float(value.detach()))

@@ -19,6 +19,7 @@ from hiem_sb3.common.networks import (  # noqa: F401  (re-exported: the shared p
     masked_argmax,
     masked_max,
 )
+from hiem_sb3.common.optim import FlatRMSprop
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 
 
@@ -36,7 +37,8 @@ class HIEMPolicy(BasePolicy):
     :param resolution: side of the downsampled segmentation/depth maps (10 in the authors' code)
     :param history: number of stacked frames (4)
     :param subgoal_label_ids: label ids that may be sub-goals (default: the catalogue's)
-    :param optimizer_class: optimiser of each of the three trained networks
+    :param optimizer_class: optimiser of each of the three trained networks (RMSprop, the authors',
+        on flat buffers: :class:`~hiem_sb3.common.optim.FlatRMSprop`)
     :param optimizer_kwargs: extra optimiser arguments
     """
 
@@ -49,7 +51,7 @@ class HIEMPolicy(BasePolicy):
         resolution: int = 10,
         history: int = HISTORY_LENGTH,
         subgoal_label_ids: Sequence[int] | None = None,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.RMSprop,
+        optimizer_class: type[th.optim.Optimizer] = FlatRMSprop,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
         if optimizer_kwargs is None and optimizer_class is th.optim.RMSprop:

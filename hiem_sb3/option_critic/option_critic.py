@@ -13,10 +13,11 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.networks import check_object_search_space
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
+from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.option_critic.policies import OptionCriticPolicy
 
 
@@ -514,8 +515,8 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         logs: dict[str, list[float]] = {"critic_loss": [], "termination_loss": [], "policy_loss": [], "entropy": []}
         fresh = self._fresh_batch()
-        for step in range(gradient_steps):
-            loss = self.critic_loss(self.replay_buffer.sample(batch_size))
+        for step, data in enumerate(sample_ahead(self.replay_buffer, gradient_steps, batch_size)):
+            loss = self.critic_loss(data)
             logs["critic_loss"].append(float(loss.detach()))
             if step == 0 and fresh is not None:
                 actor = self.actor_losses(fresh)
@@ -524,7 +525,7 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
                     logs[key].append(float(value.detach()))
             self.policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(self.policy.net.parameters(), self.max_grad_norm)
+            clip_grad_norm_(self.policy.net.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

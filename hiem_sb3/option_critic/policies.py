@@ -11,6 +11,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from hiem_sb3.common.networks import HighLevelNetwork, check_object_search_space
+from hiem_sb3.common.optim import FlatRMSprop
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
 
 
@@ -64,7 +65,8 @@ class OptionCriticPolicy(BasePolicy):
     :param net_arch: units of each fully connected layer (256, as HIEM)
     :param resolution: side of the downsampled segmentation/depth maps (10, as HIEM)
     :param history: number of stacked frames (4, as HIEM)
-    :param optimizer_class: optimiser class (RMSProp)
+    :param optimizer_class: optimiser class (RMSprop on flat buffers:
+        :class:`~hiem_sb3.common.optim.FlatRMSprop`)
     :param optimizer_kwargs: extra optimiser arguments
     """
 
@@ -77,7 +79,7 @@ class OptionCriticPolicy(BasePolicy):
         net_arch: int = 256,
         resolution: int = 10,
         history: int = HISTORY_LENGTH,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.RMSprop,
+        optimizer_class: type[th.optim.Optimizer] = FlatRMSprop,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
         if optimizer_kwargs is None and optimizer_class is th.optim.RMSprop:
