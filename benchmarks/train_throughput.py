@@ -15,10 +15,13 @@ measured alongside (the machine may be shared: only the ratios are meaningful):
   - HIEM through :func:`hiem_sb3.make_vec_env` (with the per-pose pooled keys) at each ``--n-envs``
     (ratio 0.64), then at the best N at every ratio;
   - SB3's DQN with :class:`hiem_sb3.HIEMTrunkExtractor` (one frame, no history) on the same vector
-    env, same N and replay ratio.
+    env, same N and replay ratio;
+  - HIEM at the best N with ``concurrent_learner=True`` (the gradient steps in a second process,
+    :mod:`hiem_sb3.common.concurrent`), at every ratio.
 
-Frames/s are env frames per second of ``learn`` once learning has started (after a warm-up of
-``learning_starts`` frames). Bars at ratio 0.64: HIEM (best N) >= 10x one-env HIEM, >= 1.0x DQN.
+Frames/s are env frames per second of one ``learn`` call, from the end of its warm-up
+(``learning_starts`` plus two update periods) to its return. Bars at ratio 0.64: HIEM (best N)
+>= 10x one-env HIEM, >= 1.0x DQN.
 
     python benchmarks/train_throughput.py [--part all|env|train] [--frames 20000] [--n-envs 16,64,256]
 """
@@ -40,6 +43,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_sb3 import HIEM, HIEMTrunkExtractor, make_vec_env
@@ -134,22 +138,51 @@ def trunk_kwargs(hidden: int) -> dict[str, Any]:
     }
 
 
+class Stopwatch(BaseCallback):
+    """Notes the time and the frame count at the first step at or past ``warmup`` frames.
+
+    :param warmup: frames before the timing starts
+    """
+
+    def __init__(self, warmup: int) -> None:
+        super().__init__()
+        self.warmup = warmup
+        self.start: tuple[float, int] | None = None
+
+    def _on_step(self) -> bool:
+        if self.start is None and self.num_timesteps >= self.warmup:
+            self.start = (time.perf_counter(), self.num_timesteps)
+        return True
+
+
 def learn_rate(model: BaseAlgorithm, frames: int) -> float:
-    """Env frames per second of ``learn`` after the warm-up (``learning_starts`` plus one update period)."""
-    model.learn(model.learning_starts + 2 * model.n_envs * model.train_freq.frequency)  # type: ignore[attr-defined]
-    start = time.perf_counter()
-    model.learn(frames, reset_num_timesteps=False)
-    return frames / (time.perf_counter() - start)
+    """Env frames per second of one ``learn`` call from the end of its warm-up (``learning_starts``
+    plus two update periods) to its return (a concurrent learner's last updates included)."""
+    warmup = model.learning_starts + 2 * model.n_envs * model.train_freq.frequency  # type: ignore[attr-defined]
+    watch = Stopwatch(warmup)
+    model.learn(warmup + frames, callback=watch)
+    end = time.perf_counter()
+    assert watch.start is not None
+    start, start_frames = watch.start
+    return (model.num_timesteps - start_frames) / (end - start)
 
 
 def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
     hidden, batch = args.hidden, args.batch_size
     common = {"learning_starts": args.learning_starts, "seed": 0}
 
-    def hiem(env: Any, n_envs: int, knobs: dict[str, Any]) -> HIEM:
+    def hiem(env: Any, n_envs: int, knobs: dict[str, Any], concurrent: bool = False) -> HIEM:
         # HIEM's buffer_size counts transitions per env, DQN's (SB3's) in all: the same total replay
         buffer = max(args.buffer_size // n_envs, 1)
-        return HIEM("CnnPolicy", env, policy_kwargs={"net_arch": hidden}, buffer_size=buffer, **knobs, **common)
+        return HIEM(
+            "CnnPolicy",
+            env,
+            policy_kwargs={"net_arch": hidden},
+            buffer_size=buffer,
+            concurrent_learner=concurrent,
+            **knobs,
+            **common,
+        )
 
     rows: list[dict[str, Any]] = []
 
@@ -190,6 +223,10 @@ def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
             model = hiem(env, best_n, knobs)
             record("HIEM, make_vec_env", best_n, ratio, learn_rate(model, args.frames), knobs)
             del model
+        if args.concurrent:
+            model = hiem(env, best_n, knobs, concurrent=True)
+            record("HIEM, make_vec_env, concurrent learner", best_n, ratio, learn_rate(model, args.frames), knobs)
+            del model
         dqn = DQN(
             "MultiInputPolicy", env, policy_kwargs=trunk_kwargs(hidden), buffer_size=args.buffer_size, **knobs, **common
         )
@@ -229,6 +266,12 @@ def main() -> None:
     parser.add_argument("--sync-envs", type=int, default=64, help="N of the step comparison")
     parser.add_argument("--env-steps", type=int, default=2_000, help="vector steps of the native env")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument(
+        "--no-concurrent",
+        dest="concurrent",
+        action="store_false",
+        help="leave out HIEM with concurrent_learner=True (the learner in a second process)",
+    )
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     parser.add_argument("--_build", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()

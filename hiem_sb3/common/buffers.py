@@ -23,6 +23,20 @@ from hiem_envs.memory import check_memory
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 
 
+def unit_float(array: np.ndarray, device: th.device | str) -> th.Tensor:
+    """uint8 maps as a float32 tensor in [0, 1] (``x / 255``, bit for bit, on any device).
+
+    On the CPU NumPy's divide converts and scales in one pass (about 1.5x torch's ``float().div_()``);
+    elsewhere the uint8 array goes to the device first (a quarter of the transfer) and is converted there.
+
+    :param array: uint8 maps
+    :param device: torch device of the result
+    """
+    if th.device(device).type == "cpu":
+        return th.from_numpy(np.divide(array, np.float32(255.0), dtype=np.float32))
+    return th.as_tensor(array, device=device).float().div_(255.0)
+
+
 class HIEMFrame(NamedTuple):
     """One downsampled frame per env, as stored in the buffer."""
 
@@ -241,27 +255,60 @@ class HIEMReplayBuffer(ReplayBuffer):
         self, batch_size: int, env: VecNormalize | None = None
     ) -> HIEMReplayBufferSamples:
         """Sample ``batch_size`` transitions uniformly (over rows and envs)."""
+        return self.samples_from_raw(self.raw_sample(batch_size))
+
+    def raw_sample(self, batch_size: int) -> dict[str, np.ndarray]:
+        """The NumPy half of :meth:`sample`: draw the transitions and gather their arrays (frames as uint8).
+
+        ``samples_from_raw(raw_sample(n))`` is ``sample(n)``, bit for bit and with the same draws;
+        the concurrent learner (:mod:`hiem_sb3.common.concurrent`) gathers in the acting process
+        and converts in the learning one.
+
+        :param batch_size: transitions to draw
+        :return: arrays named as :meth:`raw_layout` says
+        """
         upper = self.buffer_size if self.full else self.pos
-        return self._get_samples(np.random.randint(0, upper, size=batch_size), env=env)
+        return self._raw(np.random.randint(0, upper, size=batch_size))
 
-    def _stack(self, frames: np.ndarray, env_indices: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
-        envs = env_indices[:, None]
-        # uint8 goes to the device, then becomes float there (a quarter of the transfer on a GPU)
-        seg = self.to_torch(self.frame_seg[frames, envs], copy=False).float().div_(255.0)  # (B, T, r, r, L)
-        depth = self.to_torch(self.frame_depth[frames, envs], copy=False).float().div_(255.0)  # (B, T, r, r)
-        return seg, depth
+    def raw_layout(self, batch_size: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """Shape and dtype of each array of :meth:`raw_sample`.
 
-    def _get_samples(  # type: ignore[override]
-        self, batch_inds: np.ndarray, env: VecNormalize | None = None
-    ) -> HIEMReplayBufferSamples:
+        :param batch_size: transitions per batch
+        """
+        r, t, b = self.resolution, self.history, batch_size
+        per_transition = {
+            "seg": ((t + 1, r, r, self.n_labels), self.frame_seg.dtype),
+            "depth": ((t + 1, r, r), self.frame_depth.dtype),
+            "valid": ((self.n_subgoals,), self.valid.dtype),
+            "next_valid": ((self.n_subgoals,), self.next_valid.dtype),
+        }
+        scalars = {name: ((), getattr(self, name).dtype) for name in _RAW_SCALARS}
+        return {name: ((b, *shape), np.dtype(dtype)) for name, (shape, dtype) in {**per_transition, **scalars}.items()}
+
+    def _raw(self, batch_inds: np.ndarray) -> dict[str, np.ndarray]:
         envs = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         # s' is s's history shifted by one frame (``add``), so the T + 1 frames of s and s' are
         # gathered once, as (B, T + 1, ...): s and s' are views of it, which :func:`shared_history`
         # gets back, and each frame is converted (and reduced by the high level) once, not twice
         frames = np.concatenate([self.obs_frames[batch_inds, envs], self.next_obs_frames[batch_inds, envs][:, -1:]], 1)
-        seg_both, depth_both = self._stack(frames, envs)
+        raw = {
+            "seg": self.frame_seg[frames, envs[:, None]],
+            "depth": self.frame_depth[frames, envs[:, None]],
+            "valid": self.valid[batch_inds, envs],
+            "next_valid": self.next_valid[batch_inds, envs],
+        }
+        for name in _RAW_SCALARS:
+            raw[name] = getattr(self, name)[batch_inds, envs]
+        return raw
+
+    def samples_from_raw(self, raw: dict[str, np.ndarray]) -> HIEMReplayBufferSamples:
+        """The tensor half of :meth:`sample`: a :class:`HIEMReplayBufferSamples` of :meth:`raw_sample`'s arrays.
+
+        :param raw: arrays named as :meth:`raw_layout` says
+        """
+        seg_both, depth_both = unit_float(raw["seg"], self.device), unit_float(raw["depth"], self.device)
         seg, next_seg, depth, next_depth = seg_both[:, :-1], seg_both[:, 1:], depth_both[:, :-1], depth_both[:, 1:]
-        dones = self.dones[batch_inds, envs] * (1.0 - self.timeouts[batch_inds, envs])
+        dones = raw["dones"] * (1.0 - raw["timeouts"])
 
         def f32(a: np.ndarray) -> th.Tensor:
             return self.to_torch(np.asarray(a, dtype=np.float32))
@@ -272,20 +319,40 @@ class HIEMReplayBuffer(ReplayBuffer):
         return HIEMReplayBufferSamples(
             seg=seg,
             depth=depth,
-            target=i64(self.targets[batch_inds, envs]),
+            target=i64(raw["targets"]),
             next_seg=next_seg,
             next_depth=next_depth,
-            actions=i64(self.actions[batch_inds, envs]),
-            subgoals=i64(self.subgoals[batch_inds, envs]),
-            extrinsic_rewards=f32(self.rewards[batch_inds, envs]),
-            intrinsic_rewards=f32(self.intrinsic_rewards[batch_inds, envs]),
+            actions=i64(raw["actions"]),
+            subgoals=i64(raw["subgoals"]),
+            extrinsic_rewards=f32(raw["rewards"]),
+            intrinsic_rewards=f32(raw["intrinsic_rewards"]),
             dones=f32(dones),
-            forced_ends=f32(self.forced_ends[batch_inds, envs]),
-            proxy_dones=f32(self.proxy_dones[batch_inds, envs]),
-            valid=self.to_torch(self.valid[batch_inds, envs]),
-            next_valid=self.to_torch(self.next_valid[batch_inds, envs]),
-            returns=f32(self.returns[batch_inds, envs]),
+            forced_ends=f32(raw["forced_ends"]),
+            proxy_dones=f32(raw["proxy_dones"]),
+            valid=self.to_torch(np.asarray(raw["valid"])),
+            next_valid=self.to_torch(np.asarray(raw["next_valid"])),
+            returns=f32(raw["returns"]),
         )
+
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None
+    ) -> HIEMReplayBufferSamples:
+        return self.samples_from_raw(self._raw(batch_inds))
+
+
+#: per-transition scalar arrays of the buffer that a sample gathers
+_RAW_SCALARS = (
+    "targets",
+    "actions",
+    "subgoals",
+    "rewards",
+    "intrinsic_rewards",
+    "dones",
+    "timeouts",
+    "forced_ends",
+    "proxy_dones",
+    "returns",
+)
 
 
 def shared_history(seg: th.Tensor, next_seg: th.Tensor) -> th.Tensor | None:
@@ -323,7 +390,7 @@ def _sampler_thread() -> ThreadPoolExecutor:
     return _sampler[1]
 
 
-def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int) -> Iterator[Any]:
+def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int, threaded: bool = True) -> Iterator[Any]:
     """``n_batches`` calls of ``buffer.sample(batch_size)``, each drawn on a worker thread while the
     caller trains on the one before.
 
@@ -337,8 +404,9 @@ def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int) -> Itera
     :param buffer: the replay buffer
     :param n_batches: number of batches (gradient steps)
     :param batch_size: transitions per batch
+    :param threaded: False: draw each batch in the caller's thread when it is needed
     """
-    if n_batches <= 1:  # nothing to overlap
+    if n_batches <= 1 or not threaded:  # nothing to overlap
         for _ in range(n_batches):
             yield buffer.sample(batch_size)
         return

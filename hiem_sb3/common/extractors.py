@@ -30,6 +30,7 @@ from gymnasium.wrappers import FilterObservation, FrameStackObservation
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from hiem_envs.memory import check_memory
+from hiem_sb3.common.buffers import unit_float
 from hiem_sb3.common.networks import HighLevelNetwork
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
@@ -131,8 +132,8 @@ class HIEMTrunkExtractor(BaseFeaturesExtractor):
         r, t = self.resolution, self.history
         seg = quantize_shares(downsample_segmentation(seg_ids, self.n_labels, r, channels_last=True))
         depth = quantize_depth(downsample_depth(depth_raw, r), self.max_depth)
-        seg_t = th.as_tensor(seg, device=device).float().div_(255.0).view(batch, t, r, r, self.n_labels)
-        depth_t = th.as_tensor(depth, device=device).float().div_(255.0).view(batch, t, r, r)
+        seg_t = unit_float(seg, device).view(batch, t, r, r, self.n_labels)
+        depth_t = unit_float(depth, device).view(batch, t, r, r)
         # the target is the same in every stacked frame: take the newest one-hot block
         target = observations["target"].reshape(batch, -1)[:, -self.n_labels :].argmax(dim=1)
         return seg_t, depth_t, target

@@ -16,7 +16,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 
 from hiem_envs.memory import check_memory
-from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer
+from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, unit_float
 from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of
 from hiem_sb3.common.staged import check_parts, copy_parts, load_source, set_frozen
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
@@ -251,10 +251,7 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
 
     def _as_tensors(self, seg: np.ndarray, depth: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
         """uint8 frame histories as float tensors in [0, 1]."""
-        return (
-            th.as_tensor(seg, device=self.device).float().div_(255.0),
-            th.as_tensor(depth, device=self.device).float().div_(255.0),
-        )
+        return unit_float(seg, self.device), unit_float(depth, self.device)
 
     def _predict_inputs(
         self,

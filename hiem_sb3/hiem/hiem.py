@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import zlib
 from collections import deque
+from collections.abc import Iterator
 from typing import Any, ClassVar, NamedTuple, Self
 
 import numpy as np
@@ -11,11 +12,12 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import LinearSchedule, polyak_update
+from stable_baselines3.common.utils import LinearSchedule, get_device, polyak_update
 from torch.nn import functional as F
 
 from hiem_envs.envs.object_search import auto_thresholds
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
+from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
 from hiem_sb3.common.optim import clip_grad_norm_
@@ -289,6 +291,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     :param approach_fraction: the default intrinsic threshold's share of the largest image
         share each label reaches in the env (``label_best_shares``)
     :param max_grad_norm: gradient norm clipping of each network (40)
+    :param concurrent_learner: do the gradient steps in a forked process beside the acting one
+        (:mod:`hiem_sb3.common.concurrent`; CPU, Linux or macOS): the same sampling and updates,
+        with the acting policy one update period (``train_freq``) behind the serial one
     :param num_threads: calls ``torch.set_num_threads`` (process-wide) at construction: None
         (auto) = 1 thread unless OMP_NUM_THREADS / MKL_NUM_THREADS is set; 0 = leave torch alone
     :param stats_window_size: window of the rollout statistics
@@ -352,6 +357,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         approach_share: float = 0.05,
         approach_fraction: float = 0.6,
         max_grad_norm: float = 40.0,
+        concurrent_learner: bool = False,
         num_threads: int | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -363,6 +369,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"unknown HIEM variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
+        if concurrent_learner:
+            check_concurrent_learner(get_device(device))
         if fixed_alpha is not None and not 0.0 <= fixed_alpha <= 1.0:
             raise ValueError(f"fixed_alpha must be in [0, 1] or None, got {fixed_alpha}")
         for name, value, choices in (
@@ -439,6 +447,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.approach_share = approach_share
         self.approach_fraction = approach_fraction
         self.max_grad_norm = max_grad_norm
+        self.concurrent_learner = bool(concurrent_learner)
+        self._learner: ConcurrentLearner | None = None
+        self._due_target_updates = 0  # target copies for the learner's next request
         self.exploration_rate = exploration_initial_eps
         self.alpha = self._alpha_at(1.0)
         self.termination_value = termination_value
@@ -825,8 +836,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         """Update target networks, epsilon and alpha after each env step (as SB3's DQN)."""
         self._n_calls += 1
         if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
-            for online, target in self.policy.network_pairs():
-                polyak_update(online.parameters(), target.parameters(), self.tau)
+            if self._learner is not None:
+                self._due_target_updates += 1  # the learner's targets are the ones in use
+            else:
+                self._update_targets()
         if self.exploration_fraction is None:
             self.exploration_rate = self._epsilon_at_episode(self._n_episodes)
         else:
@@ -854,18 +867,72 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         super().dump_logs()
 
     # ----------------------------------------------------------------- learning
+    def _update_targets(self) -> None:
+        """Move the target networks towards the online ones (a copy at ``tau=1``)."""
+        for online, target in self.policy.network_pairs():
+            polyak_update(online.parameters(), target.parameters(), self.tau)
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        """Sample the replay buffer and update Q_h^e + termination, Q_l^e and Q_l^i (those not frozen)."""
+        """Sample the replay buffer and update Q_h^e + termination, Q_l^e and Q_l^i (those not frozen).
+
+        With ``concurrent_learner`` the updates run in the learner process: this draws the batches,
+        collects the previous request (whose weights act from now on) and sends the next.
+        """
+        if self.concurrent_learner:
+            logs = self._train_concurrently(gradient_steps, batch_size)
+        else:
+            self._update_learning_rate(self.policy.optimizers())
+            logs = self._gradient_steps(sample_ahead(self.replay_buffer, gradient_steps, batch_size))
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self._record_losses(logs)
+
+    def _record_losses(self, logs: dict[str, list[float]] | None) -> None:
+        for key, values in (logs or {}).items():
+            if values:  # a frozen proxy has no loss to log
+                self.logger.record(f"train/{key}", float(np.mean(values)))
+
+    def _train_concurrently(self, gradient_steps: int, batch_size: int) -> dict[str, list[float]] | None:
+        """One update period through the learner process (started, by a fork, at the first)."""
+        if self._learner is None:
+            self._learner = ConcurrentLearner(self, gradient_steps, batch_size)
+        lr = float(self.lr_schedule(self._current_progress_remaining))
+        self.logger.record("train/learning_rate", lr)
+        settings = {
+            "_current_progress_remaining": self._current_progress_remaining,
+            "exploration_rate": self.exploration_rate,
+            "num_timesteps": self.num_timesteps,
+        }
+        logs = self._learner.step(self, gradient_steps, batch_size, lr, settings, self._due_target_updates)
+        self._due_target_updates = 0
+        return logs
+
+    def _close_learner(self) -> None:
+        """End the learner process, first bringing this process's networks and optimisers to its state."""
+        learner, self._learner = self._learner, None
+        if learner is not None:
+            self._record_losses(learner.close(self))
+            for _ in range(self._due_target_updates):  # copies that fell due after the last request
+                self._update_targets()
+            self._due_target_updates = 0
+
+    def get_parameters(self) -> dict[str, dict[str, Any]]:
+        """SB3's, after the learner's state (for a ``save`` during ``learn``) has been pulled in."""
+        if self._learner is not None:
+            self._record_losses(self._learner.pull_state(self))
+        return super().get_parameters()
+
+    def _gradient_steps(self, batches: Iterator[Any]) -> dict[str, list[float]]:
+        """One update of every network that learns per batch (:class:`HIEMReplayBufferSamples`); the losses."""
         self.policy.set_training_mode(True)
         zero = th.zeros((), device=self.device)
-        self._update_learning_rate(self.policy.optimizers())
         logs: dict[str, list[float]] = {
             "high_loss": [],
             "termination_loss": [],
             "low_loss": [],
             "proxy_loss": [],
         }
-        for data in sample_ahead(self.replay_buffer, gradient_steps, batch_size):
+        for data in batches:
             losses = self.compute_losses(data)
             nets = [
                 (
@@ -893,11 +960,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 optimizer.step()
             for key, value in losses.items():
                 logs[key].append(float(value.detach()))
-        self._n_updates += gradient_steps
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        for key, values in logs.items():
-            if values:  # a frozen proxy has no loss to log
-                self.logger.record(f"train/{key}", float(np.mean(values)))
+        return logs
 
     def _high_param_groups(self) -> tuple[list[th.nn.Parameter], list[th.nn.Parameter]]:
         """The high level's parameters: the termination head's, and the rest."""
@@ -1006,7 +1069,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
     # --------------------------------------------------------------- save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_last_valid"]
+        return [*super()._excluded_save_params(), "_last_valid", "_learner", "_due_target_updates"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [
@@ -1025,14 +1088,18 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> Self:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        finally:
+            # the updates in flight finish, and this process gets the learner's optimisers and targets
+            self._close_learner()
 
 
 __all__ = [

@@ -1,0 +1,288 @@
+"""A learner process beside the acting one (``HIEM(..., concurrent_learner=True)``).
+
+On a machine with two cores, SB3's loop leaves one idle: it acts for ``train_freq`` steps, then
+trains, then acts again. :class:`ConcurrentLearner` forks the algorithm at its first update of a
+``learn`` call into a second process that does the gradient steps, while the first goes on acting.
+At the end of each update period the acting process
+
+1. draws and gathers the period's batches from its replay buffer, exactly as the serial loop
+   would at this point (same draws from the same generator, in the same order), into shared
+   memory (:meth:`~hiem_sb3.common.buffers.HIEMReplayBuffer.raw_sample`);
+2. waits for the learner to finish the previous period's request and copies the learner's online
+   weights into its own networks (shared memory too);
+3. sends the new request (which of two batch slots, the learning rate, the settings the losses
+   read, the target-network copies that fell due) and goes back to acting.
+
+So a run is the serial run with the acting policy one update period (``train_freq`` steps of
+every env) behind: the same sampling, the same updates, acted on one period later. Runs stay
+reproducible (nothing depends on timing). The learner converts the batches to tensors and does the
+gradient steps; it never reads the replay buffer.
+
+The acting process's optimisers and target networks are brought up to date when ``learn`` returns
+(or is interrupted) and before every ``save`` (``get_parameters``). The learner needs ``fork``
+(Linux, macOS), the CPU, and one torch thread per process (the default of this package).
+"""
+
+from __future__ import annotations
+
+import mmap
+import multiprocessing as mp
+import os
+import traceback
+from collections.abc import Iterator
+from multiprocessing.connection import Connection
+from typing import Any, Protocol
+
+import numpy as np
+import torch as th
+from torch import nn
+
+#: batch slots in shared memory: the acting process fills one while the learner reads the other
+N_SLOTS = 2
+
+
+class LearnerHost(Protocol):
+    """What :class:`ConcurrentLearner` needs of an algorithm (HIEM has it)."""
+
+    policy: Any
+    replay_buffer: Any
+
+    def _gradient_steps(self, batches: Iterator[Any]) -> dict[str, list[float]]: ...
+
+    def _update_targets(self) -> None: ...
+
+
+def check_concurrent_learner(device: th.device) -> None:
+    """Raise ``ValueError`` where a learner process cannot run: no ``fork``, or a GPU device.
+
+    :param device: the algorithm's torch device
+    """
+    if "fork" not in mp.get_all_start_methods():
+        raise ValueError("concurrent_learner=True needs the 'fork' start method (Linux or macOS); use False here")
+    if th.device(device).type != "cpu":
+        raise ValueError(
+            f"concurrent_learner=True runs both processes on the CPU, got device {th.device(device)}; "
+            "on a GPU use concurrent_learner=False"
+        )
+
+
+def _online(policy: Any) -> list[nn.Module]:
+    return [online for online, _ in policy.network_pairs()]
+
+
+@th.no_grad()
+def _write_weights(modules: list[nn.Module], shared: th.Tensor) -> None:
+    offset = 0
+    for module in modules:
+        for p in module.parameters():
+            n = p.numel()
+            shared[offset : offset + n].copy_(p.reshape(-1))
+            offset += n
+
+
+@th.no_grad()
+def _read_weights(modules: list[nn.Module], shared: th.Tensor) -> None:
+    offset = 0
+    for module in modules:
+        for p in module.parameters():
+            n = p.numel()
+            p.copy_(shared[offset : offset + n].view_as(p))
+            offset += n
+
+
+def _shared_array(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
+    """A NumPy array in anonymous shared memory: a forked child sees the parent's writes."""
+    size = max(int(np.prod(shape)) * dtype.itemsize, 1)
+    return np.frombuffer(mmap.mmap(-1, size), dtype=dtype, count=int(np.prod(shape))).reshape(shape)
+
+
+class _Slot:
+    """Room for ``n_batches`` raw batches (:meth:`HIEMReplayBuffer.raw_sample`) in shared memory."""
+
+    def __init__(self, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> None:
+        self.n_batches = n_batches
+        self.arrays = {name: _shared_array((n_batches, *shape), dtype) for name, (shape, dtype) in layout.items()}
+
+    def write(self, k: int, raw: dict[str, np.ndarray]) -> None:
+        for name, value in raw.items():
+            self.arrays[name][k] = value
+
+    def read(self, k: int) -> dict[str, np.ndarray]:
+        return {name: array[k] for name, array in self.arrays.items()}
+
+
+def _full_state(model: LearnerHost) -> dict[str, Any]:
+    return {
+        "policy": model.policy.state_dict(),
+        "optimizers": [o.state_dict() for o in model.policy.optimizers()],
+    }
+
+
+def _batches(model: Any, slot: _Slot, raw: list[dict[str, np.ndarray]] | None, n: int) -> Iterator[Any]:
+    buffer = model.replay_buffer
+    for k in range(n):
+        yield buffer.samples_from_raw(raw[k] if raw is not None else slot.read(k))
+
+
+def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) -> None:
+    """The learner's loop (in the forked child)."""
+    model._learner = None
+    modules = _online(model.policy)
+    try:
+        while True:
+            message = conn.recv()
+            kind = message[0]
+            if kind == "train":
+                _, slot, raw, n_batches, settings, lr, target_updates = message
+                for name, value in settings.items():
+                    setattr(model, name, value)
+                for optimizer in model.policy.optimizers():
+                    for group in optimizer.param_groups:
+                        group["lr"] = lr
+                for _ in range(target_updates):
+                    model._update_targets()
+                logs = model._gradient_steps(_batches(model, slots[slot], raw, n_batches))
+                _write_weights(modules, shared)
+                conn.send(("done", logs))
+            elif kind == "state":
+                conn.send(("state", _full_state(model)))
+            else:  # "stop"
+                conn.send(("stopped", None))
+                return
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
+
+
+def _child(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) -> None:
+    try:
+        th.set_num_threads(1)
+        _serve(model, conn, shared, slots)
+    finally:
+        conn.close()
+        os._exit(0)  # the fork's copies of envs and loggers are the parent's: no clean-up here
+
+
+class ConcurrentLearner:
+    """The learner process of one ``learn`` call (see the module docstring).
+
+    :param model: the algorithm, forked as it is now (its networks and optimisers are the learner's start)
+    :param gradient_steps: batches per request that the shared slots hold (a request with more
+        sends its batches through the pipe instead)
+    :param batch_size: transitions per batch
+    """
+
+    def __init__(self, model: LearnerHost, gradient_steps: int, batch_size: int) -> None:
+        context = mp.get_context("fork")
+        self._modules = _online(model.policy)
+        self._shared = th.zeros(sum(p.numel() for m in self._modules for p in m.parameters())).share_memory_()
+        layout = model.replay_buffer.raw_layout(batch_size)
+        self.batch_size = batch_size
+        self._slots = [_Slot(layout, max(gradient_steps, 1)) for _ in range(N_SLOTS)]
+        self._next_slot = 0
+        self._conn, child_conn = context.Pipe()
+        self._pending = False
+        self._broken = False  # the learner failed or vanished: nothing more to ask of it
+        self._process = context.Process(target=_child, args=(model, child_conn, self._shared, self._slots), daemon=True)
+        self._process.start()
+        child_conn.close()
+
+    def _receive(self, expected: str) -> Any:
+        try:
+            kind, payload = self._conn.recv()
+        except EOFError as error:
+            self._broken = True
+            self._process.join(timeout=5)
+            code = self._process.exitcode
+            raise RuntimeError(f"the learner process ended unexpectedly (exit code {code})") from error
+        if kind == "error":
+            self._broken = True
+            raise RuntimeError(f"the learner process failed:\n{payload}")
+        assert kind == expected, (kind, expected)
+        return payload
+
+    def collect(self, model: LearnerHost) -> dict[str, list[float]] | None:
+        """Wait for the request in flight and copy its weights into ``model``'s online networks.
+
+        :param model: the acting algorithm
+        :return: the request's losses (None when none was in flight)
+        """
+        if not self._pending:
+            return None
+        logs = self._receive("done")
+        self._pending = False
+        _read_weights(self._modules, self._shared)
+        return logs
+
+    def step(
+        self,
+        model: LearnerHost,
+        gradient_steps: int,
+        batch_size: int,
+        lr: float,
+        settings: dict[str, Any],
+        target_updates: int,
+    ) -> dict[str, list[float]] | None:
+        """One update period: draw its batches, collect the request in flight, send the new one.
+
+        :param model: the acting algorithm
+        :param gradient_steps: gradient steps of the period
+        :param batch_size: transitions per batch
+        :param lr: learning rate of every optimiser
+        :param settings: attributes of the algorithm that the losses read, set in the learner first
+        :param target_updates: target-network updates that fell due since the last request
+        :return: the previous request's losses (None at the first)
+        """
+        slot, fits = self._next_slot, gradient_steps <= self._slots[0].n_batches and batch_size == self.batch_size
+        # the slot's last reader (the request before the one in flight) was collected already
+        raw: list[dict[str, np.ndarray]] | None = None if fits else []
+        for k in range(gradient_steps):
+            batch = model.replay_buffer.raw_sample(batch_size)
+            if raw is None:
+                self._slots[slot].write(k, batch)
+            else:
+                raw.append(batch)
+        logs = self.collect(model)
+        self._conn.send(("train", slot, raw, gradient_steps, settings, lr, target_updates))
+        self._pending = True
+        self._next_slot = (slot + 1) % N_SLOTS
+        return logs
+
+    def pull_state(self, model: LearnerHost) -> dict[str, list[float]] | None:
+        """Bring ``model``'s networks, targets and optimisers to the learner's state (the request in
+        flight finished first).
+
+        :param model: the acting algorithm
+        :return: the losses of the request that was in flight (None if none was)
+        """
+        logs = self.collect(model)
+        self._conn.send(("state",))
+        state = self._receive("state")
+        model.policy.load_state_dict(state["policy"])
+        for optimizer, optimizer_state in zip(model.policy.optimizers(), state["optimizers"], strict=True):
+            optimizer.load_state_dict(optimizer_state)
+        return logs
+
+    def close(self, model: LearnerHost | None = None) -> dict[str, list[float]] | None:
+        """Finish: pull the learner's state into ``model`` (unless None) and end the process.
+
+        :param model: the acting algorithm, or None to end the process without pulling its state
+            (after a failure of the learner nothing is pulled)
+        :return: the losses of the request that was in flight (None if none was)
+        """
+        logs = None
+        try:
+            if model is not None and not self._broken:
+                logs = self.pull_state(model)
+            if not self._broken:
+                self._conn.send(("stop",))
+                self._receive("stopped")
+        finally:
+            self._conn.close()
+            self._process.join(timeout=10)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join()
+        return logs
+
+
+__all__ = ["ConcurrentLearner", "LearnerHost", "check_concurrent_learner"]

@@ -1,0 +1,125 @@
+"""HIEM(concurrent_learner=True): the learner process's updates, its mirrored buffer, its state."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from typing import Any
+
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+
+from hiem_sb3 import HIEM
+from hiem_sb3.common import concurrent
+from hiem_sb3.common.concurrent import check_concurrent_learner
+from tests.test_hiem import FakeObjectSearchEnv, small_model
+
+
+def vec_model(**kwargs: Any) -> HIEM:
+    return small_model(make_vec_env(FakeObjectSearchEnv, n_envs=2, seed=0), **kwargs)
+
+
+def parameters(model: HIEM) -> list[th.Tensor]:
+    pairs = model.policy.network_pairs()
+    return [p.detach().clone() for online, target in pairs for p in (*online.parameters(), *target.parameters())]
+
+
+def steps_taken(model: HIEM) -> list[float]:
+    """The high level's optimiser steps, per parameter (it learns at every gradient step)."""
+    return [float(s["step"]) for s in model.policy.optimizer_high.state_dict()["state"].values()]
+
+
+class Interrupt(BaseCallback):
+    """Raises KeyboardInterrupt at ``at`` frames."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__()
+        self.at = at
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            raise KeyboardInterrupt
+        return True
+
+
+def test_the_learner_trains_and_hands_its_state_back() -> None:
+    serial, parallel = vec_model(), vec_model(concurrent_learner=True)
+    start = parameters(parallel)
+    serial.learn(600)
+    parallel.learn(600)
+    assert parallel._learner is None and not mp.active_children(), "the learner process is still there"
+    assert parallel._n_updates == serial._n_updates > 0
+    # every gradient step was taken (by the learner) and its optimiser state came back
+    assert steps_taken(parallel) and set(steps_taken(parallel)) == {float(serial._n_updates)}
+    changed = [not th.equal(a, b) for a, b in zip(start, parameters(parallel), strict=True)]
+    assert all(changed[:4]), "the high level's first layers did not learn"
+    # the same data and updates, acted on one update period later: not the serial parameters
+    assert any(not th.equal(a, b) for a, b in zip(parameters(serial), parameters(parallel), strict=True))
+    parallel.learn(200, reset_num_timesteps=False)  # a second learn forks a new learner
+    assert parallel._n_updates > serial._n_updates and not mp.active_children()
+
+
+def test_the_first_update_is_the_serial_one_bit_for_bit() -> None:
+    # until the first update both runs act alike (the same weights); the learner then trains on
+    # the batches the serial loop draws, and hands its networks and optimisers back
+    serial = vec_model(gradient_steps=3).learn(56)  # 2 envs x train_freq 4: one update period
+    parallel = vec_model(gradient_steps=3, concurrent_learner=True).learn(56)
+    assert serial._n_updates == parallel._n_updates == 3
+    for a, b in zip(parameters(serial), parameters(parallel), strict=True):
+        assert th.equal(a, b)
+    for o, p in zip(serial.policy.optimizers(), parallel.policy.optimizers(), strict=True):
+        for x, y in zip(o.state_dict()["state"].values(), p.state_dict()["state"].values(), strict=True):
+            assert th.equal(x["square_avg"], y["square_avg"]) and float(x["step"]) == float(y["step"])
+
+
+def test_concurrent_runs_are_reproducible() -> None:
+    a = vec_model(concurrent_learner=True).learn(500)  # (a model seeds the global generators when built)
+    b = vec_model(concurrent_learner=True).learn(500)
+    for x, y in zip(parameters(a), parameters(b), strict=True):
+        assert th.equal(x, y)
+
+
+def test_a_save_during_learn_has_the_learners_state(tmp_path: Any) -> None:
+    model = vec_model(concurrent_learner=True)
+
+    class SaveAt(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == 400:
+                self.model.save(tmp_path / "mid.zip")
+                self.updates = self.model._n_updates  # type: ignore[attr-defined]
+            return True
+
+    saver = SaveAt()
+    model.learn(600, callback=saver)
+    loaded = HIEM.load(tmp_path / "mid.zip")
+    assert set(steps_taken(loaded)) == {float(saver.updates)} and saver.updates > 0
+    assert loaded._learner is None and loaded.concurrent_learner
+
+
+def test_an_interrupted_learn_ends_the_learner_and_keeps_its_updates() -> None:
+    model = vec_model(concurrent_learner=True)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(600, callback=Interrupt(at=300))
+    assert model._learner is None and not mp.active_children()
+    assert set(steps_taken(model)) == {float(model._n_updates)} and model._n_updates > 0
+    model.learn(100, reset_num_timesteps=False)  # and it can go on
+
+
+def test_a_failing_learner_raises_in_the_acting_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    def boom(self: HIEM, batches: Any) -> dict[str, list[float]]:
+        raise ArithmeticError("a loss went wrong")
+
+    monkeypatch.setattr(HIEM, "_gradient_steps", boom)  # the forked learner inherits it
+    model = vec_model(concurrent_learner=True)
+    with pytest.raises(RuntimeError, match="the learner process failed(.|\n)*a loss went wrong"):
+        model.learn(600)
+    assert model._learner is None and not mp.active_children()
+
+
+def test_where_no_learner_process_can_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ValueError, match="concurrent_learner=True runs both processes on the CPU"):
+        check_concurrent_learner(th.device("cuda"))
+    monkeypatch.setattr(concurrent.mp, "get_all_start_methods", lambda: ["spawn"])
+    with pytest.raises(ValueError, match="'fork' start method"):
+        vec_model(concurrent_learner=True)
