@@ -304,9 +304,15 @@ class HIEMReplayBuffer(ReplayBuffer):
     def samples_from_raw(self, raw: dict[str, np.ndarray]) -> HIEMReplayBufferSamples:
         """The tensor half of :meth:`sample`: a :class:`HIEMReplayBufferSamples` of :meth:`raw_sample`'s arrays.
 
-        :param raw: arrays named as :meth:`raw_layout` says
+        :param raw: arrays named as :meth:`raw_layout` says (``seg`` and ``depth`` may be float32 in
+            [0, 1] already, as :func:`unit_float` makes them)
         """
-        seg_both, depth_both = unit_float(raw["seg"], self.device), unit_float(raw["depth"], self.device)
+        seg_both, depth_both = (
+            th.from_numpy(raw[name]).to(self.device)  # scaled already (the concurrent learner's slots)
+            if raw[name].dtype == np.float32
+            else unit_float(raw[name], self.device)
+            for name in ("seg", "depth")
+        )
         seg, next_seg, depth, next_depth = seg_both[:, :-1], seg_both[:, 1:], depth_both[:, :-1], depth_both[:, 1:]
         dones = raw["dones"] * (1.0 - raw["timeouts"])
 

@@ -99,13 +99,22 @@ def _shared_array(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
 class _Slot:
     """Room for ``n_batches`` raw batches (:meth:`HIEMReplayBuffer.raw_sample`) in shared memory."""
 
+    #: maps the acting process scales to float32 in [0, 1] as it writes them (it has the time to spare)
+    SCALED = ("seg", "depth")
+
     def __init__(self, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> None:
         self.n_batches = n_batches
-        self.arrays = {name: _shared_array((n_batches, *shape), dtype) for name, (shape, dtype) in layout.items()}
+        self.arrays = {
+            name: _shared_array((n_batches, *shape), np.dtype(np.float32) if name in self.SCALED else dtype)
+            for name, (shape, dtype) in layout.items()
+        }
 
     def write(self, k: int, raw: dict[str, np.ndarray]) -> None:
         for name, value in raw.items():
-            self.arrays[name][k] = value
+            if name in self.SCALED:  # x / 255 as unit_float does it, bit for bit
+                np.divide(value, np.float32(255.0), out=self.arrays[name][k], dtype=np.float32)
+            else:
+                self.arrays[name][k] = value
 
     def read(self, k: int) -> dict[str, np.ndarray]:
         return {name: array[k] for name, array in self.arrays.items()}
