@@ -20,8 +20,9 @@ measured alongside (the machine may be shared: only the ratios are meaningful):
     :mod:`hiem_sb3.common.concurrent`), at every ratio.
 
 Frames/s are env frames per second of one ``learn`` call, from the end of its warm-up
-(``learning_starts`` plus two update periods) to its return. Bars at ratio 0.64: HIEM (best N)
->= 10x one-env HIEM, >= 1.0x DQN.
+(``learning_starts`` plus two update periods) to its return; each row is the median of
+``--repeats`` runs of a fresh model (3; every run is in the JSON). The best N is that of the
+fastest HIEM row at ratio 0.64. Bars at ratio 0.64: HIEM (best N) >= 10x one-env HIEM, >= 1.0x DQN.
 
     python benchmarks/train_throughput.py [--part all|env|train] [--frames 20000] [--n-envs 16,64,256]
 """
@@ -36,6 +37,7 @@ import resource
 import subprocess
 import sys
 import time
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -186,30 +188,36 @@ def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
 
     rows: list[dict[str, Any]] = []
 
-    def record(name: str, n_envs: int, ratio: float, fps: float, knobs: dict[str, Any]) -> None:
-        row = {"method": name, "n_envs": n_envs, "replay_ratio": ratio, "frames_per_s": fps, **knobs}
+    def record(name: str, n_envs: int, ratio: float, make: Any, knobs: dict[str, Any], frames: int) -> float:
+        """Time ``args.repeats`` fresh models from ``make()``; record and return the median frames/s."""
+        rates = []
+        for _ in range(args.repeats):
+            model = make()
+            rates.append(learn_rate(model, frames))
+            del model
+        fps = float(np.median(rates))
+        row = {"method": name, "n_envs": n_envs, "replay_ratio": ratio, "frames_per_s": fps, "runs": rates, **knobs}
         rows.append(row)
         print(json.dumps(row), flush=True)
+        return fps
 
     # one env, the authors' settings: a batch of 64 every 100 frames
     knobs = replay_ratio_kwargs(AUTHORS_REPLAY_RATIO, 1, batch)
     single = gym.make("ObjectSearch-v0", **env_kwargs(args))
-    model = hiem(single, 1, knobs)
-    record("HIEM, one env", 1, AUTHORS_REPLAY_RATIO, learn_rate(model, args.single_frames), knobs)
+    record("HIEM, one env", 1, AUTHORS_REPLAY_RATIO, partial(hiem, single, 1, knobs), knobs, args.single_frames)
     single.close()
-    del model
 
+    methods = [("HIEM, make_vec_env", False)] + ([("HIEM, make_vec_env, concurrent learner", True)] * args.concurrent)
     envs: dict[int, Any] = {}
     best_n, best_fps = 0, 0.0
     for n in args.n_envs:
         envs[n] = make_vec_env("ObjectSearch-v0", n_envs=n, seed=0, env_kwargs=env_kwargs(args, pooled_resolution=10))
         knobs = replay_ratio_kwargs(AUTHORS_REPLAY_RATIO, n, batch)
-        model = hiem(envs[n], n, knobs)
-        fps = learn_rate(model, args.frames)
-        record("HIEM, make_vec_env", n, AUTHORS_REPLAY_RATIO, fps, knobs)
-        if fps > best_fps:
-            best_n, best_fps = n, fps
-        del model
+        for name, concurrent in methods:
+            make = partial(hiem, envs[n], n, knobs, concurrent)
+            fps = record(name, n, AUTHORS_REPLAY_RATIO, make, knobs, args.frames)
+            if fps > best_fps:
+                best_n, best_fps = n, fps
     env = envs[best_n]
     for n in list(envs):
         if n != best_n:
@@ -220,18 +228,18 @@ def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
         knobs = replay_ratio_kwargs(ratio, best_n, batch, train_freq=cadence)
         assert abs(replay_ratio(batch, knobs["gradient_steps"], knobs["train_freq"], best_n) - ratio) < 1e-9
         if ratio != AUTHORS_REPLAY_RATIO:
-            model = hiem(env, best_n, knobs)
-            record("HIEM, make_vec_env", best_n, ratio, learn_rate(model, args.frames), knobs)
-            del model
-        if args.concurrent:
-            model = hiem(env, best_n, knobs, concurrent=True)
-            record("HIEM, make_vec_env, concurrent learner", best_n, ratio, learn_rate(model, args.frames), knobs)
-            del model
-        dqn = DQN(
-            "MultiInputPolicy", env, policy_kwargs=trunk_kwargs(hidden), buffer_size=args.buffer_size, **knobs, **common
+            for name, concurrent in methods:
+                record(name, best_n, ratio, partial(hiem, env, best_n, knobs, concurrent), knobs, args.frames)
+        dqn = partial(
+            DQN,
+            "MultiInputPolicy",
+            env,
+            policy_kwargs=trunk_kwargs(hidden),
+            buffer_size=args.buffer_size,
+            **knobs,
+            **common,
         )
-        record("DQN + HIEM trunk", best_n, ratio, learn_rate(dqn, args.frames), knobs)
-        del dqn
+        record("DQN + HIEM trunk", best_n, ratio, dqn, knobs, args.frames)
     env.close()
     results["train"] = rows
 
@@ -266,6 +274,7 @@ def main() -> None:
     parser.add_argument("--sync-envs", type=int, default=64, help="N of the step comparison")
     parser.add_argument("--env-steps", type=int, default=2_000, help="vector steps of the native env")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per row (the table gives the median)")
     parser.add_argument(
         "--no-concurrent",
         dest="concurrent",
