@@ -7,6 +7,8 @@ level, the authors' protocol), and one JSON line is printed and appended to ``--
 frames, wall seconds, frames/s so far, success rate, SPL, average steps.
 
     nohup python benchmarks/train_long.py --frames 5000000 --out /tmp/hiem_long.jsonl --plot /tmp/hiem_long.png &
+
+``--concurrent`` trains with ``HIEM(concurrent_learner=True)`` (the gradient steps in a second process).
 """
 
 from __future__ import annotations
@@ -111,6 +113,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="JSON-lines file of the curve")
     parser.add_argument("--plot", default=None, help="PNG of the curve, redrawn at each evaluation")
+    parser.add_argument(
+        "--concurrent", action="store_true", help="HIEM(concurrent_learner=True): the updates in a second process"
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     kwargs = {"scene": args.scene, "cache": "disk"}
@@ -125,11 +130,13 @@ def main() -> None:
         policy_kwargs={"net_arch": args.hidden},
         buffer_size=max(args.buffer_size // args.n_envs, 1),  # HIEM counts it per env
         seed=args.seed,
+        concurrent_learner=args.concurrent,
         **knobs,
     )
     print(json.dumps({"start": vars(args), "knobs": knobs}), flush=True)
     episodes = make_episodes(eval_env, args.eval_episodes, seed=1000)
-    label = f"HIEM, {args.n_envs} envs, replay ratio {args.replay_ratio:g}, seed {args.seed}"
+    learner = ", concurrent learner" if args.concurrent else ""
+    label = f"HIEM, {args.n_envs} envs{learner}, replay ratio {args.replay_ratio:g}, seed {args.seed}"
     callback = CurveCallback(eval_env, args.eval_every, episodes, args.eval_epsilon, args.out, args.plot, label)
     start = time.perf_counter()
     model.learn(args.frames, callback=callback)
