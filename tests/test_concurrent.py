@@ -123,3 +123,15 @@ def test_where_no_learner_process_can_run(monkeypatch: pytest.MonkeyPatch) -> No
     monkeypatch.setattr(concurrent.mp, "get_all_start_methods", lambda: ["spawn"])
     with pytest.raises(ValueError, match="'fork' start method"):
         vec_model(concurrent_learner=True)
+
+
+def test_batch_slots_too_large_for_memory_are_refused_before_the_fork(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = vec_model(concurrent_learner=True, gradient_steps=2000)
+    model.learn(48)  # the buffer and networks exist; no update yet (learning_starts 50)
+    monkeypatch.setenv("HIEM_MEMORY_LIMIT", "400MB")
+    with pytest.raises(MemoryError, match=r"gradient_steps=2000.*batch slots.*the largest gradient_steps that fits"):
+        model.learn(200, reset_num_timesteps=False)
+    assert model._learner is None and not mp.active_children()
+    monkeypatch.delenv("HIEM_MEMORY_LIMIT")
+    model.gradient_steps = 2
+    model.learn(100, reset_num_timesteps=False)  # and it goes on

@@ -20,7 +20,10 @@ gradient steps; it never reads the replay buffer.
 
 The acting process's optimisers and target networks are brought up to date when ``learn`` returns
 (or is interrupted) and before every ``save`` (``get_parameters``). The learner needs ``fork``
-(Linux, macOS), the CPU, and one torch thread per process (the default of this package).
+(Linux, macOS), the CPU, and one torch thread per process (the default of this package). The two
+batch slots take ``2 x gradient_steps x batch_size`` transitions of float32 maps (170 MB at
+``train_freq=25, gradient_steps=16, batch_size=64`` with 41 labels at 10 x 10), checked against
+the memory available before the fork.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch as th
 from torch import nn
+
+from hiem_envs.memory import check_memory
 
 #: batch slots in shared memory: the acting process fills one while the learner reads the other
 N_SLOTS = 2
@@ -108,6 +113,15 @@ class _Slot:
             name: _shared_array((n_batches, *shape), np.dtype(np.float32) if name in self.SCALED else dtype)
             for name, (shape, dtype) in layout.items()
         }
+
+    @classmethod
+    def nbytes(cls, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> int:
+        """Bytes of a slot of ``n_batches`` batches of this layout."""
+        total = 0
+        for name, (shape, dtype) in layout.items():
+            itemsize = 4 if name in cls.SCALED else np.dtype(dtype).itemsize
+            total += n_batches * int(np.prod(shape)) * itemsize
+        return total
 
     def write(self, k: int, raw: dict[str, np.ndarray]) -> None:
         for name, value in raw.items():
@@ -185,6 +199,12 @@ class ConcurrentLearner:
         self._modules = _online(model.policy)
         self._shared = th.zeros(sum(p.numel() for m in self._modules for p in m.parameters())).share_memory_()
         layout = model.replay_buffer.raw_layout(batch_size)
+        buffer = model.replay_buffer
+        check_memory(
+            lambda gradient_steps, batch_size: N_SLOTS * _Slot.nbytes(buffer.raw_layout(batch_size), gradient_steps),
+            {"gradient_steps": max(gradient_steps, 1), "batch_size": batch_size},
+            f"the concurrent learner's {N_SLOTS} batch slots in shared memory",
+        )
         self.batch_size = batch_size
         self._slots = [_Slot(layout, max(gradient_steps, 1)) for _ in range(N_SLOTS)]
         self._next_slot = 0
