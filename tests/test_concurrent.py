@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -135,3 +140,103 @@ def test_batch_slots_too_large_for_memory_are_refused_before_the_fork(monkeypatc
     monkeypatch.delenv("HIEM_MEMORY_LIMIT")
     model.gradient_steps = 2
     model.learn(100, reset_num_timesteps=False)  # and it goes on
+
+
+CTRL_C_SCRIPT = """
+import multiprocessing as mp, time
+from stable_baselines3.common.callbacks import BaseCallback
+from tests.test_concurrent import steps_taken, vec_model
+
+class Ready(BaseCallback):
+    def _on_step(self):
+        if self.num_timesteps == 300:
+            print("ready", flush=True)
+            time.sleep(60)  # Ctrl-C arrives here
+        return True
+
+model = vec_model(concurrent_learner=True)
+try:
+    model.learn(100_000, callback=Ready())
+except KeyboardInterrupt:
+    print("interrupted", model._n_updates, sorted(set(steps_taken(model))), len(mp.active_children()), flush=True)
+"""
+
+
+def test_ctrl_c_reaches_the_acting_process_and_the_learners_state_comes_back() -> None:
+    # SIGINT goes to the whole process group, the learner included: it must ignore it
+    root = Path(__file__).resolve().parent.parent
+    with subprocess.Popen(
+        [sys.executable, "-c", CTRL_C_SCRIPT], cwd=root, stdout=subprocess.PIPE, text=True, start_new_session=True
+    ) as child:
+        assert child.stdout is not None
+        assert child.stdout.readline().strip() == "ready"
+        os.killpg(child.pid, signal.SIGINT)
+        out, _ = child.communicate(timeout=120)
+    words = out.split()
+    assert words[0] == "interrupted", out
+    updates = int(words[1])
+    assert updates > 0 and out.split(maxsplit=2)[2].startswith(f"[{float(updates)}] 0"), out
+
+
+class LaggedHIEM(HIEM):
+    """Serial HIEM that acts with the weights of one update period before, in one process.
+
+    What the concurrent learner should be, bit for bit: the same draws and updates in the same
+    order, the acting networks one request behind, and the target copies that fall due made with
+    the learning weights at the next update.
+    """
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._learning: list[th.Tensor] | None = None
+        self._lagged_targets = 0
+
+    def _online_tensors(self) -> list[th.Tensor]:
+        return [p for online, _ in self.policy.network_pairs() for p in online.parameters()]
+
+    def _load(self, tensors: list[th.Tensor]) -> None:
+        with th.no_grad():
+            for p, value in zip(self._online_tensors(), tensors, strict=True):
+                p.copy_(value)
+
+    def _snapshot(self) -> list[th.Tensor]:
+        return [p.detach().clone() for p in self._online_tensors()]
+
+    def _on_step(self) -> None:
+        updates = self._update_targets
+        self._update_targets = lambda: setattr(self, "_lagged_targets", self._lagged_targets + 1)  # type: ignore[method-assign]
+        try:
+            super()._on_step()
+        finally:
+            self._update_targets = updates  # type: ignore[method-assign]
+
+    def _catch_up(self) -> None:
+        if self._learning is not None:
+            self._load(self._learning)  # the learning weights back
+        for _ in range(self._lagged_targets):
+            self._update_targets()
+        self._lagged_targets = 0
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self._catch_up()
+        acting = self._snapshot()  # what the learner had finished when this request was sent
+        super().train(gradient_steps, batch_size)
+        self._learning = self._snapshot()
+        self._load(acting)
+
+    def learn(self, *args: Any, **kwargs: Any) -> LaggedHIEM:
+        try:
+            return super().learn(*args, **kwargs)
+        finally:
+            self._catch_up()
+            self._learning = None
+
+
+def test_the_concurrent_learner_is_the_serial_loop_acting_one_period_behind_bit_for_bit() -> None:
+    small = {"learning_starts": 50, "train_freq": 4, "batch_size": 16, "target_update_interval": 100, "seed": 0}
+    env = make_vec_env(FakeObjectSearchEnv, n_envs=2, seed=0)
+    lagged = LaggedHIEM("CnnPolicy", env, policy_kwargs={"net_arch": 32}, **small).learn(600)  # small_model's settings
+    parallel = vec_model(concurrent_learner=True).learn(600)
+    assert lagged._n_updates == parallel._n_updates > 20
+    for a, b in zip(parameters(lagged), parameters(parallel), strict=True):
+        assert th.equal(a, b)

@@ -96,14 +96,12 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
     assert proxy_rate >= random_rate + 0.1
 
 
-@pytest.mark.parametrize("concurrent_learner", [False, True], ids=["serial", "concurrent-learner"])
-def test_hiem_finds_one_studio_target(concurrent_learner: bool) -> None:
+def test_hiem_finds_one_studio_target() -> None:
     # 8 envs of the shared vector env, acted for in one batch, at a replay ratio of 16 (2 batches
     # of 64 per step of 8 envs): half the updates of one env at train_freq=2, and half the time.
     # Measured over seeds 0, 1, 2 (on 30 episodes of another evaluation env): SR 0.97, 0.93, 1.00 at
     # epsilon 0.05, mean length 34, 61, 51; greedy 0.87, 0.73, 0.77 (at a learning rate of 1e-3 the
-    # seeds spread from 0.73 to 1.00). With the concurrent learner (updates in a second process, the
-    # acting policy one update period = one step of the 8 envs behind): SR CONC_FIGURES
+    # seeds spread from 0.73 to 1.00)
     env = hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=0, env_kwargs={"scene": "studio", "targets": [TARGET]})
     eval_env = make_vec_env(studio, n_envs=1, seed=500, env_kwargs={"targets": [TARGET]})
     rng = np.random.default_rng(0)
@@ -129,7 +127,6 @@ def test_hiem_finds_one_studio_target(concurrent_learner: bool) -> None:
         learning_rate=5e-4,
         policy_kwargs={"net_arch": 128},
         seed=0,
-        concurrent_learner=concurrent_learner,
     )
     model.learn(16_000)
     assert model.alpha == 0.0  # acting with the extrinsic low level at the end

@@ -31,6 +31,7 @@ from __future__ import annotations
 import mmap
 import multiprocessing as mp
 import os
+import signal
 import traceback
 from collections.abc import Iterator
 from multiprocessing.connection import Connection
@@ -178,6 +179,9 @@ def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) 
 
 def _child(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) -> None:
     try:
+        # Ctrl-C reaches the whole process group: the acting process handles it and then asks for
+        # this process's state, so the learner must outlive it
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         th.set_num_threads(1)
         _serve(model, conn, shared, slots)
     finally:
