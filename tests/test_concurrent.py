@@ -143,7 +143,8 @@ def test_batch_slots_too_large_for_memory_are_refused_before_the_fork(monkeypatc
 
 
 CTRL_C_SCRIPT = """
-import multiprocessing as mp, time
+import multiprocessing as mp, signal, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal (a background job inherits SIG_IGN)
 from stable_baselines3.common.callbacks import BaseCallback
 from tests.test_concurrent import steps_taken, vec_model
 
@@ -171,7 +172,11 @@ def test_ctrl_c_reaches_the_acting_process_and_the_learners_state_comes_back() -
         assert child.stdout is not None
         assert child.stdout.readline().strip() == "ready"
         os.killpg(child.pid, signal.SIGINT)
-        out, _ = child.communicate(timeout=120)
+        try:
+            out, _ = child.communicate(timeout=120)
+        finally:
+            if child.poll() is None:
+                os.killpg(child.pid, signal.SIGKILL)
     words = out.split()
     assert words[0] == "interrupted", out
     updates = int(words[1])
