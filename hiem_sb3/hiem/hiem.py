@@ -895,6 +895,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     def _train_concurrently(self, gradient_steps: int, batch_size: int) -> dict[str, list[float]] | None:
         """One update period through the learner process (started, by a fork, at the first)."""
         if self._learner is None:
+            check_concurrent_learner(self.device)  # again: a loaded model may have moved to a GPU
             self._learner = ConcurrentLearner(self, gradient_steps, batch_size)
         lr = float(self.lr_schedule(self._current_progress_remaining))
         self.logger.record("train/learning_rate", lr)
