@@ -15,8 +15,10 @@ At the end of each update period the acting process
 
 So a run is the serial run with the acting policy one update period (``train_freq`` steps of
 every env) behind: the same sampling, the same updates, acted on one period later. Runs stay
-reproducible (nothing depends on timing). The learner converts the batches to tensors and does the
-gradient steps; it never reads the replay buffer.
+reproducible (nothing depends on timing). The learner wraps the batches as tensors (their maps
+arrive scaled to [0, 1]) and does the gradient steps; it never reads the replay buffer. Acting one
+period behind is not free everywhere: with ``train_freq=1`` on 8 studio envs it cost about 0.1 of
+success rate over 3 seeds, while at the authors' cadence on the apartment no cost showed (README).
 
 The acting process's optimisers and target networks are brought up to date when ``learn`` returns
 (or is interrupted) and before every ``save`` (``get_parameters``). The learner needs ``fork``
