@@ -185,6 +185,8 @@ class Settings:
         quantile of all of theirs (the paper's start was 39 steps away, against a 25.6 mean)
     :param progress_freq: env frames between progress lines
     :param checkpoint_freq: env frames between a training run's checkpoints (``--resume``); 0: none
+    :param concurrent_learner: HIEM-class runs (proxy stage, h-DQN, the HIEM rows) do their gradient
+        steps in a second process (``HIEM(concurrent_learner=True)``; for ``--jobs 1``)
     :param methods: the rows and stages, in the paper's order (a stage before the rows that start from it)
     """
 
@@ -215,6 +217,7 @@ class Settings:
     figure_quantile: float = 0.8
     progress_freq: int = 50_000
     checkpoint_freq: int = 100_000
+    concurrent_learner: bool = False
     methods: dict[str, MethodSpec] = field(default_factory=dict)
 
 
@@ -578,6 +581,7 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
         "MultiInputPolicy",
         env,
         buffer_size=buffer,
+        concurrent_learner=s.concurrent_learner,
         alpha_warmup_episodes=s.alpha_warmup_episodes,
         alpha_decay_episodes=s.decay_episodes,
         exploration_decay_episodes=s.decay_episodes,
@@ -1527,6 +1531,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, one process each (default 1)")
     parser.add_argument(
+        "--concurrent-learner",
+        action="store_true",
+        help="HIEM-class runs update in a second process beside the acting one (use with --jobs 1)",
+    )
+    parser.add_argument(
         "--backend", choices=BACKENDS, default="local", help="local worker processes (default) or Ray tasks"
     )
     parser.add_argument(
@@ -1567,6 +1576,8 @@ def choose_settings(args: argparse.Namespace) -> Settings:
         settings = replace(settings, seeds=parse_seeds(str(args.seed)))
     if args.episodes is not None:
         settings = replace(settings, n_eval_episodes=args.episodes)
+    if args.concurrent_learner:
+        settings = replace(settings, concurrent_learner=True)
     if args.frames is not None:
         if args.frames < 3:
             raise SystemExit(f"--frames must be at least 3 (a third goes to the proxy stage), got {args.frames}")

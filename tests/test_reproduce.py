@@ -349,3 +349,15 @@ def test_unknown_backend_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         reproduce.parse_args(["--quick", "--backend", "spark"])
     assert "invalid choice: 'spark' (choose from 'local', 'ray')" in capsys.readouterr().err
+
+
+def test_concurrent_learner_trains_the_hiem_class_runs_and_is_part_of_the_settings(tmp_path: Path) -> None:
+    summary = reproduce.run(["--quick", "--out", str(tmp_path), "--methods", "hiem", "--concurrent-learner"])
+    assert summary["results"]["hiem"]["timesteps"] >= QUICK.methods["hiem"].timesteps
+    for key in ("proxy", "h-dqn", "hiem"):
+        model = load(tmp_path / "methods" / key / "seed0" / "model.zip")
+        assert model.concurrent_learner and model._n_updates > 0  # type: ignore[attr-defined]
+    assert json.loads((tmp_path / "settings.json").read_text())["concurrent_learner"] is True
+    # acting one update period behind changes the results: a serial run may not join the folder
+    with pytest.raises(SystemExit, match="concurrent_learner"):
+        reproduce.run(["--quick", "--out", str(tmp_path), "--methods", "hiem"])
