@@ -335,8 +335,8 @@ class HIEMReplayBuffer(ReplayBuffer):
             dones=f32(dones),
             forced_ends=f32(raw["forced_ends"]),
             proxy_dones=f32(raw["proxy_dones"]),
-            valid=self.to_torch(np.asarray(raw["valid"])),
-            next_valid=self.to_torch(np.asarray(raw["next_valid"])),
+            valid=self.to_torch(raw["valid"]),
+            next_valid=self.to_torch(raw["next_valid"]),
             returns=f32(raw["returns"]),
         )
 
@@ -396,7 +396,7 @@ def _sampler_thread() -> ThreadPoolExecutor:
     return _sampler[1]
 
 
-def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int, threaded: bool = True) -> Iterator[Any]:
+def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int) -> Iterator[Any]:
     """``n_batches`` calls of ``buffer.sample(batch_size)``, each drawn on a worker thread while the
     caller trains on the one before.
 
@@ -410,9 +410,8 @@ def sample_ahead(buffer: ReplayBuffer, n_batches: int, batch_size: int, threaded
     :param buffer: the replay buffer
     :param n_batches: number of batches (gradient steps)
     :param batch_size: transitions per batch
-    :param threaded: False: draw each batch in the caller's thread when it is needed
     """
-    if n_batches <= 1 or not threaded:  # nothing to overlap
+    if n_batches <= 1:  # nothing to overlap
         for _ in range(n_batches):
             yield buffer.sample(batch_size)
         return

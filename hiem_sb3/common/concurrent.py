@@ -78,24 +78,25 @@ def _online(policy: Any) -> list[nn.Module]:
     return [online for online, _ in policy.network_pairs()]
 
 
-@th.no_grad()
-def _write_weights(modules: list[nn.Module], shared: th.Tensor) -> None:
+def _parameter_slices(modules: list[nn.Module]) -> Iterator[tuple[th.Tensor, slice]]:
+    """Each parameter of ``modules`` with its place in the flat shared weight tensor."""
     offset = 0
     for module in modules:
         for p in module.parameters():
-            n = p.numel()
-            shared[offset : offset + n].copy_(p.reshape(-1))
-            offset += n
+            yield p, slice(offset, offset + p.numel())
+            offset += p.numel()
+
+
+@th.no_grad()
+def _write_weights(modules: list[nn.Module], shared: th.Tensor) -> None:
+    for p, place in _parameter_slices(modules):
+        shared[place].copy_(p.reshape(-1))
 
 
 @th.no_grad()
 def _read_weights(modules: list[nn.Module], shared: th.Tensor) -> None:
-    offset = 0
-    for module in modules:
-        for p in module.parameters():
-            n = p.numel()
-            p.copy_(shared[offset : offset + n].view_as(p))
-            offset += n
+    for p, place in _parameter_slices(modules):
+        p.copy_(shared[place].view_as(p))
 
 
 def _shared_array(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:

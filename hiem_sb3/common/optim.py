@@ -12,7 +12,8 @@ norm and one product. Together they take about a third of the time of their torc
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from typing import Any, NamedTuple
 
 import torch as th
@@ -146,6 +147,15 @@ class FlatRMSprop(th.optim.RMSprop):
             flat = self._flat[index] = self._lay_out(group)
         return flat
 
+    @contextmanager
+    def _only(self, groups: list[dict[str, Any]]) -> Iterator[None]:
+        """RMSprop's own methods see only ``groups`` (those not laid out flat) meanwhile."""
+        kept, self.param_groups = self.param_groups, groups
+        try:
+            yield
+        finally:
+            self.param_groups = kept
+
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Zero the gradients: in place for the flat groups, as torch does for the others.
 
@@ -159,11 +169,8 @@ class FlatRMSprop(th.optim.RMSprop):
             else:
                 others.append(group)
         if others:
-            kept, self.param_groups = self.param_groups, others
-            try:
+            with self._only(others):
                 super().zero_grad(set_to_none=set_to_none)
-            finally:
-                self.param_groups = kept
 
     @th.no_grad()
     def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
@@ -191,11 +198,8 @@ class FlatRMSprop(th.optim.RMSprop):
             avg = flat.square_avg.sqrt().add_(group["eps"])
             flat.param.addcdiv_(grad, avg, value=-group["lr"])
         if others:
-            kept, self.param_groups = self.param_groups, others
-            try:
+            with self._only(others):
                 super().step()
-            finally:
-                self.param_groups = kept
         return loss
 
 
