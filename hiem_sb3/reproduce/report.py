@@ -1,0 +1,254 @@
+"""The reproduction's outputs: a row over its seeds (:func:`summarize_row`), Table I
+(:func:`make_table`), the learning curves (:func:`plot_curves`) and Fig. 3 (:func:`plot_trajectories`)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from hiem_sb3.common.metrics import METRIC_KEYS
+from hiem_sb3.reproduce.building import make_env
+from hiem_sb3.reproduce.settings import FIGURE_METHODS, Settings
+
+
+def _fmt(value: Any, digits: int = 2) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def _mean_std(values: Sequence[Any]) -> tuple[float | None, float | None]:
+    """Mean and (population) std of the known values; std None for fewer than two."""
+    known = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not known:
+        return None, None
+    return float(np.mean(known)), (float(np.std(known)) if len(known) > 1 else None)
+
+
+def _mean_curve(curves: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Point-by-point mean over seeds (the points every seed has)."""
+    n = min((len(c) for c in curves), default=0)
+    keys = ("timesteps", "episodes", "wall_s", "spl", "success_rate")
+    return [{k: _mean_std([c[i].get(k) for c in curves])[0] for k in keys} for i in range(n)]
+
+
+def summarize_row(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One row over its seeds: mean and std of every metric of every protocol, the per-seed results,
+    the mean learning curve, and the first seed's trajectory and episodes (Fig. 3).
+
+    :param runs: the row's per-seed results, first seed first
+    """
+    first = runs[0]
+    protocols = {}
+    for name in first["protocols"]:
+        stats: dict[str, Any] = {}
+        for metric in METRIC_KEYS:
+            mean, std = _mean_std([r["protocols"][name][metric] for r in runs])
+            stats[metric], stats[f"{metric}_std"] = mean, std
+        protocols[name] = stats
+    hierarchy: dict[str, Any] = {}
+    for metric in ("option_length_mean", "intrinsic_success_rate"):
+        mean, std = _mean_std([r.get("hierarchy", {}).get(metric) for r in runs])
+        if mean is not None:
+            hierarchy[metric], hierarchy[f"{metric}_std"] = mean, std
+    table = protocols[next(iter(first["protocols"]))]
+    return {
+        "key": first["key"],
+        "label": first["label"],
+        "kind": first["kind"],
+        "row": first.get("row", True),
+        "perception": first["perception"],
+        "seeds": [r["seed"] for r in runs],
+        "timesteps": _mean_std([r["timesteps"] for r in runs])[0],
+        "train_episodes": _mean_std([r.get("train_episodes", 0) for r in runs])[0],
+        "train_wall_s": _mean_std([r["train_wall_s"] for r in runs])[0],
+        "eval_wall_s": _mean_std([r["eval_wall_s"] for r in runs])[0],
+        "metrics": table,
+        "protocols": protocols,
+        "hierarchy": hierarchy,
+        "curve": _mean_curve([r["curve"] for r in runs]),
+        "trajectory": first.get("trajectory"),
+        "episodes": first["episodes"],
+        "per_seed": {str(r["seed"]): {k: v for k, v in r.items() if k not in ("skipped", "episodes")} for r in runs},
+    }
+
+
+def _pm(stats: dict[str, Any], metric: str, digits: int = 2) -> str:
+    mean, std = stats.get(metric), stats.get(f"{metric}_std")
+    if mean is None:
+        return "-"
+    return _fmt(mean, digits) if std is None else f"{_fmt(mean, digits)} ± {_fmt(std, digits)}"
+
+
+def make_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The paper's Table I in Markdown (mean ± std over seeds, the authors' evaluation protocol),
+    then SR / SPL under the other protocols and HIEM's option statistics per stage.
+
+    :param rows: the rows' summaries (:func:`summarize_row`), in order; stages are left out of Table I
+    """
+    lines = [
+        "| Method | seeds | SR | AS / MS | SPL | AR | frames | episodes | train (s) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        if not r.get("row", True):
+            continue
+        m = r["metrics"]
+        lines.append(
+            f"| {r['label']} | {len(r['seeds'])} | {_pm(m, 'success_rate')} | {_fmt(m['avg_steps'])} / "
+            f"{_fmt(m['avg_min_steps'])} | {_pm(m, 'spl')} | {_pm(m, 'avg_discounted_return')} "
+            f"| {r['timesteps']:,.0f} | {r['train_episodes']:,.0f} | {r['train_wall_s']:.0f} |"
+        )
+    names = list(rows[0]["protocols"]) if rows else []
+    lines += [
+        "",
+        "SR / SPL under each evaluation protocol (authors': epsilon 0.1 at both levels, alpha 0), "
+        "and HIEM's mean option length and intrinsic success rate at the end of each stage's training:",
+        "",
+        "| Method | " + " | ".join(f"SR {n} | SPL {n}" for n in names) + " | option length | intrinsic SR |",
+        "| --- |" + " ---: |" * (2 * len(names) + 2),
+    ]
+    for r in rows:
+        cells = [f"{_pm(r['protocols'][n], 'success_rate')} | {_pm(r['protocols'][n], 'spl')}" for n in names]
+        h = r.get("hierarchy", {})
+        lines.append(
+            f"| {r['label']} | " + " | ".join(cells) + f" | {_pm(h, 'option_length_mean', 1)} "
+            f"| {_pm(h, 'intrinsic_success_rate')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+_COLORS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+]
+
+
+def _nice_max(value: float) -> float:
+    """The axis end: ``value`` rounded up to 1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6 or 8 times a power of ten."""
+    if value <= 0:
+        return 1.0
+    power = 10 ** math.floor(math.log10(value))
+    return next(m * power for m in (1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10) if m * power >= value)
+
+
+def _axis_label(value: float) -> str:
+    for unit, size in (("M", 1e6), ("k", 1e3)):
+        if value >= size:
+            return f"{value / size:g}{unit}"
+    return f"{value:g}"
+
+
+def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "evaluation SPL (mean over seeds)") -> None:
+    """Evaluation SPL (mean over seeds) against training frames and against training wall time,
+    side by side, one line per learned row (cv2 drawing, RGB PNG).
+
+    :param results: the rows' summaries (:func:`summarize_row`), with their ``curve``
+    :param path: the PNG to write
+    :param title: the y axis' title
+    """
+    from hiem_envs.viz import save_png
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    learned = [r for r in results if r["curve"]]
+    label_width = max([cv2.getTextSize(r["label"], font, 0.5, 1)[0][0] for r in learned] + [100])
+    panel_w, height, left, top, bottom = 560, 520, 70, 50, 60
+    width = 2 * (left + panel_w) + 40 + 33 + label_width + 20  # the legend right of the panels
+    img = np.full((height, width, 3), 255, dtype=np.uint8)
+    # the SPL axis ends at the next 0.1 above the best point (SPL 1 would squash low curves flat)
+    best = max([c["spl"] or 0.0 for r in learned for c in r["curve"]] + [0])
+    top_spl = min(1.0, max(0.2, math.ceil(10 * best) / 10))
+    max_wall = max([c["wall_s"] or 0.0 for r in learned for c in r["curve"]] + [1.0])
+    wall_in_min = max_wall >= 600
+    scale = 60.0 if wall_in_min else 1.0
+    panels = (
+        ("timesteps", "training frames", 1.0, [c["timesteps"] for r in learned for c in r["curve"]]),
+        ("wall_s", "training wall time (" + ("min" if wall_in_min else "s") + ")", scale, [max_wall]),
+    )
+    for p, (x_key, x_title, x_scale, xs) in enumerate(panels):
+        x_max = _nice_max(max([x / x_scale for x in xs] + [1e-9]))
+        x0 = left + p * (left + panel_w)
+        x1, y0, y1 = x0 + panel_w, height - bottom, top
+
+        def px(x: float, spl: float, x0: int = x0, x1: int = x1, x_max: float = x_max) -> tuple[int, int]:
+            return int(x0 + (x1 - x0) * x / x_max), int(height - bottom + (top - height + bottom) * spl / top_spl)
+
+        cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
+        for i in range(6):
+            spl = top_spl * i / 5
+            cv2.line(img, px(0, spl), px(x_max, spl), (225, 225, 225), 1)
+            cv2.putText(img, f"{spl:.2f}", (x0 - 45, px(0, spl)[1] + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            x = x_max * i / 5
+            text = _axis_label(x)
+            tw = cv2.getTextSize(text, font, 0.45, 1)[0][0]
+            cv2.putText(img, text, (px(x, 0)[0] - tw // 2, y0 + 20), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        tw = cv2.getTextSize(x_title, font, 0.55, 1)[0][0]
+        cv2.putText(img, x_title, ((x0 + x1 - tw) // 2, height - 15), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, title, (x0 - 45, 30), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        for i, r in enumerate(learned):
+            color = _COLORS[i % len(_COLORS)]
+            points = [px((c[x_key] or 0.0) / x_scale, c["spl"] or 0.0) for c in r["curve"]]
+            for a, b in itertools.pairwise(points):
+                cv2.line(img, a, b, color, 2, cv2.LINE_AA)
+            for q in points:
+                cv2.circle(img, q, 3, color, -1, cv2.LINE_AA)
+    legend_x = 2 * (left + panel_w) + 40
+    for i, r in enumerate(learned):
+        color = _COLORS[i % len(_COLORS)]
+        y = top + 10 + 24 * i
+        cv2.line(img, (legend_x, y), (legend_x + 25, y), color, 3)
+        cv2.putText(img, r["label"], (legend_x + 33, y + 5), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    save_png(path, img)
+
+
+def plot_trajectories(results: Sequence[dict[str, Any]], settings: Settings, path: Path) -> bool:
+    """Fig. 3: top-down trajectories of DQN, h-DQN, HIEM-low and HIEM from one start, tiled 2 x 2.
+
+    :param results: the rows' results (those with a ``trajectory``)
+    :param settings: the run's settings (for the scene)
+    :param path: the PNG to write
+    :return: False when none of the four methods was run
+    """
+    from hiem_envs.viz import save_png
+
+    by_key = {r["key"]: r for r in results if r.get("trajectory")}
+    keys = [k for k in FIGURE_METHODS if k in by_key]
+    if not keys:
+        return False
+    env = make_env(settings, "hiem")
+    panels = []
+    for key in keys:
+        traj = by_key[key]["trajectory"]
+        first = by_key[key]["episodes"][traj["episode"]]
+        env.reset(options={"target": first["target"], "start_pose": tuple(traj["poses"][0])})
+        poses = [tuple(p) for p in traj["poses"]]
+        panel = env.unwrapped.top_down_map(trajectory=poses, subgoals=traj["subgoals"])  # type: ignore[attr-defined]
+        caption = np.full((40, panel.shape[1], 3), 255, dtype=np.uint8)
+        outcome = "success" if traj["success"] else "failure"
+        label, shortest = by_key[key]["label"], first["min_steps"]
+        text = f"{label}: {first['target']}, {traj['steps']} steps, {outcome} (shortest {shortest})"
+        cv2.putText(caption, text, (10, 27), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+        panels.append(np.concatenate([caption, panel], axis=0))
+    env.close()
+    height = max(p.shape[0] for p in panels)
+    width = max(p.shape[1] for p in panels)
+    panels = [
+        np.pad(p, ((0, height - p.shape[0]), (0, width - p.shape[1]), (0, 0)), constant_values=255) for p in panels
+    ]
+    while len(panels) % 2:
+        panels.append(np.full_like(panels[0], 255))
+    rows = [np.concatenate(panels[i : i + 2], axis=1) for i in range(0, len(panels), 2)]
+    save_png(path, np.concatenate(rows, axis=0))
+    return True
