@@ -128,7 +128,7 @@ def main() -> None:
         "CnnPolicy",
         env,
         policy_kwargs={"net_arch": args.hidden},
-        buffer_size=max(args.buffer_size // args.n_envs, 1),  # HIEM counts it per env
+        buffer_size=args.buffer_size,  # in all
         seed=args.seed,
         concurrent_learner=args.concurrent,
         **knobs,

@@ -174,8 +174,7 @@ def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
     common = {"learning_starts": args.learning_starts, "seed": 0}
 
     def hiem(env: Any, n_envs: int, knobs: dict[str, Any], concurrent: bool = False) -> HIEM:
-        # HIEM's buffer_size counts transitions per env, DQN's (SB3's) in all: the same total replay
-        buffer = max(args.buffer_size // n_envs, 1)
+        buffer = args.buffer_size  # in all, as DQN's (SB3's): the same total replay
         return HIEM(
             "CnnPolicy",
             env,

@@ -56,6 +56,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from hiem_envs.memory import InsufficientMemoryError, check_memory
+from hiem_sb3.common.buffers import per_env_capacity
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
 from hiem_sb3.common.checkpoints import (
     CHECKPOINTS,
@@ -734,14 +735,21 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 def _check_dqn_buffer(venv: VecEnv, kwargs: dict[str, Any]) -> None:
-    """SB3's ReplayBuffer stores observations and next observations: refuse a buffer_size that cannot fit."""
+    """SB3's ReplayBuffer stores observations and next observations: refuse a buffer_size that cannot fit.
+
+    Its ``buffer_size`` counts transitions in all: each of the ``n`` envs keeps ``max(buffer_size // n, 1)``.
+    """
     per_obs = sum(
         int(np.prod(s.shape or (1,))) * np.dtype(s.dtype or np.int64).itemsize
         for s in getattr(venv.observation_space, "spaces", {}).values()
     )
     size = int(kwargs.get("buffer_size", 1_000_000))
     n = venv.num_envs
-    check_memory(lambda buffer_size: buffer_size * n * (2 * per_obs + 32), {"buffer_size": size}, "DQN's replay buffer")
+    check_memory(
+        lambda buffer_size: per_env_capacity(buffer_size, n) * n * (2 * per_obs + 32),
+        {"buffer_size": size},
+        f"DQN's replay buffer ({n} envs)",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 import yaml
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
+import hiem_sb3
 from hiem_sb3 import train
 
 from .conftest import tiny_spec
@@ -195,3 +197,90 @@ def test_resume_refuses_a_changed_command(files: dict[str, Path], finished_run: 
 def test_the_command_works_after_every_error(files: dict[str, Path], tmp_path: Path) -> None:
     result = train.run(base(files, tmp_path / "ok"))
     assert result["num_timesteps"] >= 40 and (tmp_path / "ok" / "model.zip").is_file()
+
+
+# --------------------------------------------------------------------------- constructor arguments
+# (argument, a value out of range, the valid range as the message gives it); each case for each class that has it
+COMMON_RANGES = [
+    ("batch_size", 0, "an integer >= 1"),
+    ("batch_size", 16.0, "an integer >= 1"),
+    ("gradient_steps", 0, "an integer >= 1 or -1"),
+    ("gradient_steps", -2, "an integer >= 1 or -1"),
+    ("train_freq", 0, "an integer >= 1 or (n, unit)"),
+    ("train_freq", (4, "epoch"), "unit one of ['step', 'episode']"),
+    ("train_freq", (0, "step"), "an integer >= 1"),
+    ("learning_rate", 0.0, "a number > 0 or a schedule"),
+    ("learning_rate", float("inf"), "a finite number > 0"),
+    ("learning_rate", lambda progress: -1e-3, "a schedule of rates >= 0"),
+    ("gamma", 1.5, "a number in [0, 1]"),
+    ("tau", 0.0, "a number in (0, 1]"),
+    ("buffer_size", 0, "an integer >= 1"),
+    ("learning_starts", -1, "an integer >= 0"),
+    ("target_update_interval", 0, "an integer >= 1"),
+    ("exploration_fraction", 0.0, "a number in (0, 1]"),  # SB3's LinearSchedule divides by it
+    ("exploration_initial_eps", -0.1, "a number in [0, 1]"),
+    ("exploration_final_eps", 1.5, "a number in [0, 1]"),
+    ("max_grad_norm", 0.0, "a number > 0"),
+    ("max_grad_norm", float("nan"), "a number > 0"),
+    ("stats_window_size", 0, "an integer >= 1"),
+    ("num_threads", -1, "an integer >= 0 or None"),
+]
+HIEM_RANGES = [
+    ("max_option_steps", 0, "an integer >= 1"),
+    ("alpha_initial", 1.5, "a number in [0, 1]"),
+    ("alpha_final", -0.5, "a number in [0, 1]"),
+    ("alpha_fraction", 2.0, "a number in [0, 1] or None"),
+    ("fixed_alpha", 2.0, "a number in [0, 1] or None"),
+    ("alpha_warmup_episodes", -1, "an integer >= 0"),
+    ("alpha_decay_episodes", 10.5, "an integer >= 0"),
+    ("exploration_decay_episodes", -3, "an integer >= 0"),
+    ("high_exploration_rate", 1.1, "a number in [0, 1] or None"),
+    ("proxy_exploration_rate", -0.1, "a number in [0, 1] or None"),
+    ("termination_margin", -0.01, "a number >= 0"),
+    ("deliberation_cost", -1.0, "a number >= 0"),
+    ("approach_share", 0.0, "a number in (0, 1]"),
+    ("approach_fraction", 1.5, "a number in (0, 1]"),
+    ("intrinsic_threshold", 0.0, "a share in (0, 1]"),
+]
+OC_RANGES = [
+    ("n_options", 0, "an integer >= 1"),
+    ("termination_reg", -0.01, "a number >= 0"),
+    ("entropy_coef", -0.01, "a number >= 0"),
+]
+RANGE_CASES = [
+    *((cls, *case) for cls in ("HIEM", "OptionCritic") for case in COMMON_RANGES),
+    *(("HIEM", *case) for case in HIEM_RANGES),
+    *(("OptionCritic", *case) for case in OC_RANGES),
+]
+
+
+@pytest.mark.parametrize(
+    ("cls", "argument", "value", "valid"), RANGE_CASES, ids=[f"{c[0]}-{c[1]}={c[2]!r}" for c in RANGE_CASES]
+)
+def test_out_of_range_arguments_are_refused_before_anything_is_built(
+    tiny_env, monkeypatch: pytest.MonkeyPatch, cls: str, argument: str, value, valid: str
+) -> None:
+    algo = getattr(hiem_sb3, cls)
+
+    def built(*args, **kwargs):
+        raise AssertionError("the base class (env wrapper, schedules, then networks and replay) was reached")
+
+    with monkeypatch.context() as m:
+        m.setattr(OffPolicyAlgorithm, "__init__", built)
+        with pytest.raises(ValueError) as error:
+            algo("MultiInputPolicy", tiny_env, **{argument: value})
+    message = str(error.value)
+    assert argument in message and valid in message, message
+    if not callable(value):
+        assert repr(value) in message, message
+    # the class still builds afterwards, with valid arguments
+    algo("MultiInputPolicy", tiny_env, buffer_size=100, policy_kwargs={"net_arch": 8})
+
+
+def test_hiem_train_names_an_out_of_range_hyperparameter(files: dict[str, Path], tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit):
+        train.main([*base(files, out), "--params", "batch_size:0"])
+    err = capsys.readouterr().err
+    assert "batch_size must be an integer >= 1, got 0" in err and len(err.strip().splitlines()) <= 3, err
+    assert not out.exists()

@@ -97,8 +97,15 @@ def test_histories_are_reconstructed() -> None:
     assert batch.valid.shape == (32, N_SUBGOALS) and batch.valid.dtype.is_floating_point is False
 
 
+def test_buffer_size_counts_transitions_in_all() -> None:
+    # as SB3's ReplayBuffer: each env keeps max(buffer_size // n_envs, 1)
+    for total, n_envs, per_env in ((100, 2, 50), (101, 4, 25), (3, 8, 1)):
+        buffer = HIEMReplayBuffer(total, object_search_space(), spaces.Discrete(6), n_envs=n_envs)
+        assert buffer.buffer_size == per_env and buffer.rewards.shape == (per_env, n_envs)
+
+
 def test_wraparound_keeps_histories_consistent() -> None:
-    buffer = HIEMReplayBuffer(7, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS)
+    buffer = HIEMReplayBuffer(14, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS)
     expected = fill(buffer, [1, 1, 3, 1, 9, 2, 1, 1, 5])  # many 1-step episodes: 2 frames per step
     assert buffer.full
     rows = np.arange(7)

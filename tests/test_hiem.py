@@ -334,6 +334,43 @@ def test_save_load_identical(tmp_path: Any) -> None:
     assert bare.intrinsic_threshold == model.intrinsic_threshold
 
 
+def _as_saved_before_0_1_0(path: Any) -> None:
+    """Rewrite a save as HIEM wrote it before buffer_size counted in all: per env, no format key."""
+    import json
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        files = {name: z.read(name) for name in z.namelist()}
+    data = json.loads(files["data"])
+    data["buffer_size"] //= data["n_envs"]
+    del data["buffer_size_counts"]
+    files["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as z:
+        for name, content in files.items():
+            z.writestr(name, content)
+
+
+def test_an_old_save_keeps_its_per_env_buffer_size(tmp_path: Any) -> None:
+    vec_env = make_vec_env(FakeObjectSearchEnv, n_envs=2, seed=0)
+    model = small_model(vec_env, buffer_size=300)
+    assert model.replay_buffer.buffer_size == 150 and model.buffer_size_counts == "total"
+    model.save(tmp_path / "new.zip")
+    model.save(tmp_path / "old.zip")
+    _as_saved_before_0_1_0(tmp_path / "old.zip")  # buffer_size 150: per env
+    for name in ("new", "old"):  # both hold 150 transitions per env once loaded on 2 envs
+        loaded = HIEM.load(tmp_path / name, env=vec_env)  # SB3 adds the ".zip"
+        assert (loaded.buffer_size, loaded.replay_buffer.buffer_size) == (300, 150), name
+        loaded.save(tmp_path / f"{name}_again.zip")  # and it is saved in the new format
+        assert HIEM.load(tmp_path / f"{name}_again.zip", env=vec_env).replay_buffer.buffer_size == 150
+    # on 4 envs an old save keeps its 150 per env; a new one shares its 300 transitions
+    four = make_vec_env(FakeObjectSearchEnv, n_envs=4, seed=0)
+    assert HIEM.load(tmp_path / "old.zip", env=four).replay_buffer.buffer_size == 150
+    assert HIEM.load(tmp_path / "new.zip", env=four).replay_buffer.buffer_size == 75
+    assert HIEM.load(tmp_path / "old.zip").replay_buffer.buffer_size == 150  # no env: the saved n_envs
+    # an explicit buffer_size is taken as it is (in all)
+    assert HIEM.load(tmp_path / "old.zip", env=vec_env, buffer_size=100).replay_buffer.buffer_size == 50
+
+
 def test_vec_env_two_envs() -> None:
     vec_env = make_vec_env(FakeObjectSearchEnv, n_envs=2, seed=0)
     model = small_model(vec_env)

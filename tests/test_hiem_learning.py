@@ -84,7 +84,7 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
         batch_size=64,
         target_update_interval=1000,
         exploration_fraction=0.3,
-        buffer_size=10_000 // 8,  # per env
+        buffer_size=10_000,  # in all: 1,250 per env
         learning_rate=5e-4,
         policy_kwargs={"net_arch": 64},
         seed=0,
@@ -123,7 +123,7 @@ def test_hiem_finds_one_studio_target() -> None:
         target_update_interval=1000,
         exploration_fraction=0.3,
         alpha_fraction=0.5,
-        buffer_size=20_000 // 8,  # per env
+        buffer_size=20_000,  # in all: 2,500 per env
         learning_rate=5e-4,
         policy_kwargs={"net_arch": 128},
         seed=0,

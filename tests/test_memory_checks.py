@@ -11,7 +11,7 @@ from hiem_envs import memory
 from hiem_envs.envs import object_search
 from hiem_envs.envs.object_search import ObjectSearchEnv, observation_bytes
 from hiem_envs.memory import InsufficientMemoryError, check_memory, format_bytes, largest_fitting, parse_bytes
-from hiem_sb3 import HIEM, OptionCritic, wrap_history
+from hiem_sb3 import HIEM, OptionCritic, make_vec_env, wrap_history
 from hiem_sb3.common.buffers import HIEMReplayBuffer
 
 from .conftest import tiny_spec
@@ -87,9 +87,11 @@ def test_replay_buffer_size_is_checked(tiny_env, monkeypatch: pytest.MonkeyPatch
     need = HIEMReplayBuffer.memory_needed(1000, 2, 10, 4, n_labels, n_labels)
     monkeypatch.setenv(memory.MEMORY_LIMIT_VARIABLE, str(need))
     buf = HIEMReplayBuffer(1000, space, actions, n_envs=2, n_subgoals=n_labels)
-    assert buf.memory_bytes() <= need
-    with pytest.raises(InsufficientMemoryError, match=r"buffer_size=1001, .*largest buffer_size that fits is 1000 "):
-        HIEMReplayBuffer(1001, space, actions, n_envs=2, n_subgoals=n_labels)
+    assert buf.memory_bytes() == need  # the estimate is exact
+    # buffer_size counts transitions in all: 1001 keeps 500 per env as 1000 does, 1002 keeps 501
+    HIEMReplayBuffer(1001, space, actions, n_envs=2, n_subgoals=n_labels)
+    with pytest.raises(InsufficientMemoryError, match=r"buffer_size=1002, .*largest buffer_size that fits is 1001 "):
+        HIEMReplayBuffer(1002, space, actions, n_envs=2, n_subgoals=n_labels)
 
 
 @pytest.mark.parametrize("algo", [HIEM, OptionCritic])
@@ -102,6 +104,26 @@ def test_algorithm_sizes_are_checked_before_the_networks(tiny_env, algo) -> None
     model = algo("MultiInputPolicy", tiny_env, buffer_size=100, learning_starts=10, policy_kwargs={"net_arch": 16})
     model.learn(20)
     assert model.num_timesteps >= 20
+
+
+@pytest.fixture(scope="module")
+def envs_256():
+    env = make_vec_env("ObjectSearch-v0", n_envs=256, seed=0, env_kwargs={"scene": tiny_spec(), "resolution": 16})
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("algo", "policy"), [(HIEM, "CnnPolicy"), (HIEM, "MultiInputPolicy"), (OptionCritic, "CnnPolicy")]
+)
+def test_buffer_size_counts_the_transitions_of_all_envs(envs_256, monkeypatch, algo, policy) -> None:
+    # the check refuses anything above 1 GiB (networks included); per env, 10,000 would take 21 GB
+    monkeypatch.setenv(memory.MEMORY_LIMIT_VARIABLE, "1GiB")
+    model = algo(policy, envs_256, buffer_size=10_000)
+    buffer = model.replay_buffer
+    assert (buffer.n_envs, buffer.buffer_size) == (256, 39)  # 10,000 // 256 each: 9,984 in all, as SB3's
+    assert buffer.memory_bytes() < 2**30
+    assert buffer.memory_bytes() == HIEMReplayBuffer.memory_needed(10_000, 256, 10, 4, 41, buffer.n_subgoals)
 
 
 def test_frame_stack_history_is_checked(tiny_env) -> None:

@@ -37,6 +37,15 @@ def unit_float(array: np.ndarray, device: th.device | str) -> th.Tensor:
     return th.as_tensor(array, device=device).float().div_(255.0)
 
 
+def per_env_capacity(buffer_size: int, n_envs: int) -> int:
+    """Transitions each env keeps of a replay of ``buffer_size`` in all (SB3's rule: at least one).
+
+    :param buffer_size: transitions, all envs together
+    :param n_envs: number of envs
+    """
+    return max(int(buffer_size) // int(n_envs), 1)
+
+
 class HIEMFrame(NamedTuple):
     """One downsampled frame per env, as stored in the buffer."""
 
@@ -70,7 +79,8 @@ class HIEMReplayBuffer(ReplayBuffer):
 
     ``add`` takes :class:`HIEMFrame` observations (already downsampled by HIEM), not raw ones.
 
-    :param buffer_size: max number of transitions per env
+    :param buffer_size: max number of transitions, all envs together (as SB3's): each env keeps
+        ``max(buffer_size // n_envs, 1)``, which :attr:`buffer_size` holds once built
     :param observation_space: the ``ObjectSearch-v0`` Dict observation space
     :param action_space: Discrete atomic actions
     :param device: PyTorch device of the sampled tensors
@@ -112,6 +122,7 @@ class HIEMReplayBuffer(ReplayBuffer):
             {"buffer_size": int(buffer_size), "history": int(history)},
             f"HIEMReplayBuffer ({n_envs} envs, {resolution} x {resolution} maps of {n_labels} labels)",
         )
+        buffer_size = per_env_capacity(buffer_size, n_envs)
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         self.n_labels = n_labels
         self.n_subgoals = n_subgoals
@@ -152,13 +163,14 @@ class HIEMReplayBuffer(ReplayBuffer):
     ) -> int:
         """Bytes the arrays of a buffer with these sizes take (what :meth:`memory_bytes` reports once built).
 
-        :param buffer_size: transitions per env
+        :param buffer_size: transitions, all envs together (each keeps ``max(buffer_size // n_envs, 1)``)
         :param n_envs: number of envs
         :param resolution: side of the downsampled maps
         :param history: frames per stacked observation
         :param n_labels: labels of the catalogue
         :param n_subgoals: sub-goals including "random"
         """
+        buffer_size = per_env_capacity(buffer_size, n_envs)
         frames = (2 * buffer_size + 2 * history) * n_envs * resolution * resolution * (n_labels + 1)
         # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool
         rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals)

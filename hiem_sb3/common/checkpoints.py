@@ -246,7 +246,9 @@ def restore_checkpoint(
     # load() runs _setup_model after restoring the saved attributes, and some algorithms reset
     # counters there (OptionCritic's _n_calls, option statistics): put the saved ones back
     data, _, _ = load_from_zip_file(checkpoint / "model.zip", device=model.device)
-    for key, value in (data or {}).items():
+    data = data or {}
+    data.pop("buffer_size", None)  # left as load() made it: it converts the per-env number of older saves
+    for key, value in data.items():
         if isinstance(value, bool | int | float | np.ndarray | deque | list) and hasattr(model, key):
             setattr(model, key, value)
     if state.get("replay_buffer") and (checkpoint / "replay_buffer.pkl").is_file():

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import io
+import json
+import math
 import os
+import zipfile
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -13,7 +18,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.vec_env import VecEnv
 
 from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, unit_float
@@ -23,6 +29,113 @@ from hiem_sb3.common.subgoals import HISTORY_LENGTH
 
 StateT = TypeVar("StateT", bound=tuple[Any, ...])
 SelfAlgo = TypeVar("SelfAlgo", bound="ObjectSearchOffPolicyAlgorithm")
+
+#: what a saved model's ``buffer_size`` counts. Saves without this key are from before 0.1.0's
+#: change, when it counted transitions per env: :meth:`ObjectSearchOffPolicyAlgorithm.load` converts them
+BUFFER_SIZE_COUNTS = "total"
+
+
+def _is_integer(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+
+
+def check_range(
+    owner: str,
+    name: str,
+    value: Any,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    integer: bool = False,
+    low_open: bool = False,
+    or_none: bool = False,
+    also: str = "",
+) -> None:
+    """Raise a ``ValueError`` naming ``name``, ``value`` and the valid range unless ``value`` lies in it.
+
+    :param owner: the class whose argument it is, for the message
+    :param name: the argument
+    :param value: its value
+    :param low: the lower bound (None: none)
+    :param high: the upper bound, always included (None: none)
+    :param integer: the value must be an integer (bools are not)
+    :param low_open: the lower bound is excluded
+    :param or_none: None is valid too
+    :param also: other valid values, as the message should add them (``"or -1"``)
+    """
+    if value is None and or_none:
+        return
+    kind = "an integer" if integer else "a number"
+    if low is not None and high is not None:
+        valid = f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}]"
+    elif low is not None:
+        valid = f"{kind} {'>' if low_open else '>='} {low:g}"
+    else:
+        valid = kind
+    valid += "".join(f" {extra}" for extra in (also, "or None" if or_none else "") if extra)
+    ok = (_is_integer(value) if integer else _is_number(value)) and not math.isnan(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value <= high
+    if not ok:
+        raise ValueError(f"{owner}: {name} must be {valid}, got {value!r}")
+
+
+def check_learning_rate(owner: str, learning_rate: Any) -> None:
+    """A learning rate is a finite number > 0, or a schedule whose rates at both ends are finite and >= 0.
+
+    :param owner: the class whose argument it is, for the message
+    :param learning_rate: the constant or the schedule (progress_remaining -> rate)
+    """
+    if not callable(learning_rate):
+        check_range(owner, "learning_rate", learning_rate, 0, low_open=True, also="or a schedule")
+        if not math.isfinite(learning_rate):
+            raise ValueError(f"{owner}: learning_rate must be a finite number > 0 or a schedule, got {learning_rate!r}")
+        return
+    for progress in (1.0, 0.0):
+        rate = learning_rate(progress)
+        if not _is_number(rate) or not math.isfinite(rate) or rate < 0:
+            raise ValueError(
+                f"{owner}: learning_rate must be a number > 0 or a schedule of rates >= 0; the schedule "
+                f"gives {rate!r} at progress_remaining={progress}"
+            )
+
+
+def check_train_freq(owner: str, train_freq: Any) -> None:
+    """``train_freq`` is an integer >= 1 or ``(n >= 1, "step" | "episode")``, as SB3 reads it.
+
+    :param owner: the class whose argument it is, for the message
+    :param train_freq: the value
+    """
+    units = [unit.value for unit in TrainFrequencyUnit]
+    also = f"or (n, unit) with n an integer >= 1 and unit one of {units}"
+    if not isinstance(train_freq, tuple | list):
+        check_range(owner, "train_freq", train_freq, 1, integer=True, also=also)
+        return
+    n, unit = train_freq if len(train_freq) == 2 else (0, None)
+    if not (_is_integer(n) and n >= 1 and getattr(unit, "value", unit) in units):
+        raise ValueError(f"{owner}: train_freq must be an integer >= 1 {also}, got {train_freq!r}")
+
+
+def _saved_data(path: str | Path | io.BufferedIOBase) -> dict[str, Any] | None:
+    """The JSON ``data`` of a saved model (as SB3's ``load`` finds the file), None where it cannot be read."""
+    try:
+        if not isinstance(path, str | os.PathLike):
+            source: Any = path
+        else:
+            source = Path(path)
+            if not source.exists() and source.suffix != ".zip":
+                source = Path(f"{path}.zip")
+        with zipfile.ZipFile(source) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None  # SB3's load reports what is wrong with the file
+    return data if isinstance(data, dict) else None
 
 
 class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
@@ -36,7 +149,8 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     :param policy: policy class or alias (resolved here: SB3 refuses "CnnPolicy" for Dict spaces)
     :param env: the env (or VecEnv, or its registered id)
     :param learning_rate: learning rate, constant or schedule
-    :param buffer_size: replay capacity in transitions per env
+    :param buffer_size: replay capacity in transitions, all envs together (as SB3's): each env keeps
+        ``max(buffer_size // n_envs, 1)``
     :param learning_starts: env steps before the first update
     :param batch_size: minibatch size
     :param tau: soft update coefficient of the target networks (1 = hard copy)
@@ -85,6 +199,23 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         seed: int | None,
         device: th.device | str,
     ) -> None:
+        # SB3 checks none of these, and some fail only deep inside learn(): refuse them before anything is built
+        owner = type(self).__name__
+        check_learning_rate(owner, learning_rate)
+        check_train_freq(owner, train_freq)
+        ranges: tuple[tuple[str, Any, float | None, float | None, dict[str, Any]], ...] = (
+            ("buffer_size", buffer_size, 1, None, {"integer": True}),
+            ("learning_starts", learning_starts, 0, None, {"integer": True}),
+            ("batch_size", batch_size, 1, None, {"integer": True}),
+            ("tau", tau, 0, 1, {"low_open": True}),
+            ("gamma", gamma, 0, 1, {}),
+            ("stats_window_size", stats_window_size, 1, None, {"integer": True}),
+            ("num_threads", num_threads, 0, None, {"integer": True, "or_none": True}),
+        )
+        for name, number, low, high, options in ranges:
+            check_range(owner, name, number, low, high, **options)
+        if gradient_steps != -1:
+            check_range(owner, "gradient_steps", gradient_steps, 1, integer=True, also="or -1 (one per env step)")
         configure_threads(num_threads)
         if isinstance(policy, str):
             policy = self._get_policy_from_name(policy)
@@ -97,7 +228,7 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
             batch_size,
             tau,
             gamma,
-            train_freq,
+            tuple(train_freq) if isinstance(train_freq, list) else train_freq,  # a YAML list
             gradient_steps,
             action_noise=None,
             replay_buffer_class=replay_buffer_class,
@@ -112,6 +243,7 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
             support_multi_env=True,
             supported_action_spaces=(spaces.Discrete,),
         )
+        self.buffer_size_counts = BUFFER_SIZE_COUNTS  # saved with the model (see load)
         self._train_state: Any = None  # the training loop's hierarchy (a predict state)
         self._step_cache: dict[str, Any] = {}  # what _sample_action hands to _store_transition
         self._check_memory()
@@ -143,6 +275,39 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
             {"buffer_size": int(self.buffer_size), "history": int(kwargs.get("history", HISTORY_LENGTH))},
             f"{type(self).__name__}'s replay buffer and networks ({n_envs} envs, {res} x {res} maps)",
         )
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfAlgo],
+        path: str | Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfAlgo:
+        """SB3's ``load``. A model saved when ``buffer_size`` counted transitions per env (before
+        0.1.0, as the shipped agents were) keeps that many per env: its number is multiplied by the
+        envs it is loaded with.
+
+        :param path: the saved model
+        :param env: the env to attach (its ``num_envs`` becomes the model's)
+        :param device: torch device
+        :param custom_objects: saved attributes to replace, as SB3's
+        :param print_system_info: print the saving and the current system's versions
+        :param force_reset: reset the env before training
+        :param kwargs: attributes to set on the loaded model
+        """
+        if "buffer_size" not in kwargs:
+            data = _saved_data(path)
+            if data is not None and "buffer_size_counts" not in data and _is_integer(data.get("buffer_size")):
+                if env is None:
+                    n_envs = int(data.get("n_envs", 1))
+                else:
+                    n_envs = env.num_envs if isinstance(env, VecEnv) else 1
+                kwargs["buffer_size"] = int(data["buffer_size"]) * n_envs
+        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     # ------------------------------------------------------------------ staged training
     def init_from(

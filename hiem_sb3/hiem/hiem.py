@@ -19,7 +19,7 @@ from hiem_envs.envs.object_search import auto_thresholds
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
 from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
 from hiem_sb3.common.frames import push_frame
-from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
@@ -235,7 +235,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         :class:`HIEMPolicy`)
     :param env: an ``ObjectSearch-v0`` env (or VecEnv, or its registered id)
     :param learning_rate: RMSProp learning rate (1e-4 in the paper), constant or schedule
-    :param buffer_size: replay capacity in transitions per env (10,000 in the authors' code)
+    :param buffer_size: replay capacity in transitions, all envs together, as SB3's (10,000 in the
+        authors' code): each env keeps ``max(buffer_size // n_envs, 1)``
     :param learning_starts: steps of uniformly random acting before the first update
     :param batch_size: minibatch size of every update (64)
     :param tau: soft update coefficient of the target networks (1 = hard copy)
@@ -367,33 +368,45 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        # every argument is checked before the env, the networks or the replay buffer is touched
         if variant not in VARIANTS:
             raise ValueError(f"unknown HIEM variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
-        if concurrent_learner:
-            check_concurrent_learner(get_device(device))
-        if fixed_alpha is not None and not 0.0 <= fixed_alpha <= 1.0:
-            raise ValueError(f"fixed_alpha must be in [0, 1] or None, got {fixed_alpha}")
         for name, value, choices in (
             ("option_end", option_end, OPTION_ENDS),
             ("proxy_terminal", proxy_terminal, PROXY_TERMINALS),
             ("termination_update", termination_update, TERMINATION_UPDATES),
             ("beta_next_from", beta_next_from, BETA_SOURCES),
+            ("termination_value", termination_value, TERMINATION_VALUES),
         ):
             if value not in choices:
-                raise ValueError(f"unknown {name} {value!r}; valid choices: {', '.join(choices)}")
-        for name, rate in (
-            ("high_exploration_rate", high_exploration_rate),
-            ("proxy_exploration_rate", proxy_exploration_rate),
-        ):
-            if rate is not None and not 0.0 <= rate <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1] or None, got {rate}")
-        for name, count in (
-            ("alpha_warmup_episodes", alpha_warmup_episodes),
-            ("alpha_decay_episodes", alpha_decay_episodes),
-            ("exploration_decay_episodes", exploration_decay_episodes),
-        ):
-            if isinstance(count, bool) or not isinstance(count, int) or count < 0:
-                raise ValueError(f"{name} must be an int >= 0, got {count!r}")
+                raise ValueError(f"HIEM: unknown {name} {value!r}; valid choices: {', '.join(choices)}")
+        ranges: tuple[tuple[str, Any, float | None, float | None, dict[str, Any]], ...] = (
+            ("target_update_interval", target_update_interval, 1, None, {"integer": True}),
+            ("exploration_fraction", exploration_fraction, 0, 1, {"low_open": True, "or_none": True}),
+            ("exploration_initial_eps", exploration_initial_eps, 0, 1, {}),
+            ("exploration_final_eps", exploration_final_eps, 0, 1, {}),
+            ("alpha_initial", alpha_initial, 0, 1, {}),
+            ("alpha_final", alpha_final, 0, 1, {}),
+            ("alpha_fraction", alpha_fraction, 0, 1, {"or_none": True}),
+            ("alpha_warmup_episodes", alpha_warmup_episodes, 0, None, {"integer": True}),
+            ("alpha_decay_episodes", alpha_decay_episodes, 0, None, {"integer": True}),
+            ("exploration_decay_episodes", exploration_decay_episodes, 0, None, {"integer": True}),
+            ("high_exploration_rate", high_exploration_rate, 0, 1, {"or_none": True}),
+            ("proxy_exploration_rate", proxy_exploration_rate, 0, 1, {"or_none": True}),
+            ("fixed_alpha", fixed_alpha, 0, 1, {"or_none": True}),
+            ("max_option_steps", max_option_steps, 1, None, {"integer": True}),
+            ("termination_margin", termination_margin, 0, None, {}),
+            ("deliberation_cost", deliberation_cost, 0, None, {}),
+            ("approach_share", approach_share, 0, 1, {"low_open": True}),
+            ("approach_fraction", approach_fraction, 0, 1, {"low_open": True}),
+            ("max_grad_norm", max_grad_norm, 0, None, {"low_open": True}),
+        )
+        for name, number, low, high, options in ranges:
+            check_range("HIEM", name, number, low, high, **options)
+        if intrinsic_threshold is not None:
+            _as_threshold(intrinsic_threshold)
+        if concurrent_learner:
+            check_concurrent_learner(get_device(device))
         super().__init__(
             policy,
             env,
@@ -453,10 +466,6 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.exploration_rate = exploration_initial_eps
         self.alpha = self._alpha_at(1.0)
         self.termination_value = termination_value
-        if termination_value not in TERMINATION_VALUES:
-            raise ValueError(
-                f"unknown termination_value {termination_value!r}; valid values: {', '.join(TERMINATION_VALUES)}"
-            )
         if intrinsic_threshold is None and _init_setup_model:
             intrinsic_threshold = self._env_intrinsic_threshold()
         self.intrinsic_threshold: float | np.ndarray = _as_threshold(intrinsic_threshold)

@@ -5,7 +5,8 @@
 # gamma 0.99, one update every 100 frames, target copy every 100,000 frames, replay 10,000,
 # epsilon 1 -> 0.1, options of at most 25 steps, termination margin 0.005, gradient norm 40,
 # 256-unit layers over 10 x 10 maps of the last 4 frames. Their schedules counted episodes
-# (10,000 of them); here they are fractions of --frames.
+# (10,000 of them); here they are fractions of --frames. buffer_size counts the transitions of all
+# --n-envs envs together, as SB3's does.
 ObjectSearch-v0:
   n_timesteps: !!float 5e6
   policy: MultiInputPolicy

@@ -2,6 +2,7 @@
 # The authors' settings where they share them with HIEM (RMSProp 1e-4, batch 64, gamma 0.99,
 # train every 100 frames, target copy every 100,000, replay 10,000, epsilon 1 -> 0.1), with
 # 4 options, termination regulariser (xi) 0.01 and entropy bonus 0.01 (the usual Option-Critic values).
+# buffer_size counts the transitions of all --n-envs envs together, as SB3's does.
 ObjectSearch-v0:
   n_timesteps: !!float 5e6
   policy: MultiInputPolicy

@@ -16,7 +16,7 @@ from torch.nn import functional as F
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.networks import check_object_search_space
-from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.option_critic.policies import OptionCriticPolicy
 
@@ -130,7 +130,8 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
     :param env: an ``ObjectSearch-v0`` env (or VecEnv, or its registered id)
     :param n_options: number of options (4)
     :param learning_rate: RMSProp learning rate (1e-4 as the paper's methods), constant or schedule
-    :param buffer_size: replay capacity in transitions per env
+    :param buffer_size: replay capacity in transitions, all envs together, as SB3's: each env keeps
+        ``max(buffer_size // n_envs, 1)``
     :param learning_starts: env steps (options chosen uniformly) before the first update
     :param batch_size: critic minibatch size
     :param tau: soft update coefficient of the target network (1 = hard copy)
@@ -197,19 +198,19 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if not isinstance(n_options, int | np.integer) or n_options < 1:
-            raise ValueError(f"n_options must be an integer >= 1, got {n_options!r}")
-        for name, value in (
-            ("exploration_initial_eps", exploration_initial_eps),
-            ("exploration_final_eps", exploration_final_eps),
-            ("gamma", gamma),
-        ):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {value}")
-        if entropy_coef < 0 or termination_reg < 0:
-            raise ValueError(f"entropy_coef and termination_reg must be >= 0, got {entropy_coef}, {termination_reg}")
-        if target_update_interval < 1:
-            raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
+        # every argument is checked before the env, the networks or the replay buffer is touched
+        ranges: tuple[tuple[str, Any, float | None, float | None, dict[str, Any]], ...] = (
+            ("n_options", n_options, 1, None, {"integer": True}),
+            ("target_update_interval", target_update_interval, 1, None, {"integer": True}),
+            ("exploration_fraction", exploration_fraction, 0, 1, {"low_open": True}),
+            ("exploration_initial_eps", exploration_initial_eps, 0, 1, {}),
+            ("exploration_final_eps", exploration_final_eps, 0, 1, {}),
+            ("termination_reg", termination_reg, 0, None, {}),
+            ("entropy_coef", entropy_coef, 0, None, {}),
+            ("max_grad_norm", max_grad_norm, 0, None, {"low_open": True}),
+        )
+        for name, number, low, high, options in ranges:
+            check_range("OptionCritic", name, number, low, high, **options)
         super().__init__(
             policy,
             env,
