@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -212,6 +213,26 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(
     resumed = load(folder / "model.zip")
     assert "proxy" in resumed.frozen_parts  # type: ignore[attr-defined]
     assert resumed.learning_starts == saved + QUICK.learning_starts  # type: ignore[attr-defined]
+
+
+def test_progress_lines_and_the_table_count_the_frames_trained(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # quick: 133 and 266 frames for the stages, trained in whole rollouts of 25 steps of 4 envs
+    reproduce.run(["--quick", "--out", str(tmp_path), "--methods", "h-dqn"])
+    printed = capsys.readouterr().out
+    targets = {m[1]: int(m[2]) for m in re.finditer(r"^(.+), seed 0: training (\d+) frames", printed, re.M)}
+    assert set(targets) == {"proxy (stage)", "h-DQN"}
+    progress = re.findall(r"^  \[(.+), seed 0\] (\d+)/(\d+) frames", printed, re.M)
+    assert {label for label, _, _ in progress} == set(targets)
+    for label, done, total in progress:  # every line out of the target the run trains to
+        assert int(total) == targets[label] and int(done) <= targets[label], (label, done, total)
+    table = (tmp_path / "table.md").read_text()
+    for key, label in (("proxy", "proxy (stage)"), ("h-dqn", "h-DQN")):
+        result = json.loads((tmp_path / "methods" / key / "seed0" / "result.json").read_text())
+        assert result["timesteps"] == targets[label] >= QUICK.methods[key].timesteps
+        assert result["curve"][-1]["timesteps"] <= targets[label]
+    assert "| h-DQN | 1 |" in table and f"| {targets['h-DQN']:,} |" in table  # the table's frames
 
 
 def test_frames_scales_every_learned_row_and_the_stages() -> None:

@@ -89,8 +89,10 @@ from hiem_sb3.reproduce.runner import (
     method_folder,
     part_fingerprint,
     rollout,
+    rollout_frames,
     run_method,
     saved_runs,
+    trained_frames,
     with_stages,
 )
 from hiem_sb3.reproduce.settings import (
@@ -143,6 +145,7 @@ __all__ = [
     "plot_curves",
     "plot_trajectories",
     "rollout",
+    "rollout_frames",
     "run",
     "run_method",
     "run_methods",
@@ -151,5 +154,6 @@ __all__ = [
     "saved_runs",
     "settings_conflicts",
     "summarize_row",
+    "trained_frames",
     "with_stages",
 ]

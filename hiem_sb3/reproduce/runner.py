@@ -16,6 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecEnv
 
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
@@ -284,6 +285,40 @@ def method_folder(out: Path, key: str, seed: int) -> Path:
     return out / "methods" / key / f"seed{seed}"
 
 
+def rollout_frames(model: Any) -> int:
+    """Env frames of one of the model's rollouts (all envs together): SB3 collects whole rollouts
+    before it checks the frame budget, so a run trains a multiple of them.
+
+    Off-policy models roll out ``train_freq`` steps (one step when ``train_freq`` counts episodes,
+    whose rollouts have no fixed length), A2C ``n_steps``.
+
+    :param model: an SB3-style model with its training env
+    """
+    train_freq = getattr(model, "train_freq", None)
+    if train_freq is None:
+        steps = int(getattr(model, "n_steps", 1))
+    else:
+        steps = train_freq.frequency if train_freq.unit == TrainFrequencyUnit.STEP else 1
+    return int(model.n_envs) * steps
+
+
+def trained_frames(model: Any, budget: int, start: int = 0) -> int:
+    """The frames a run of ``budget`` frames ends at: from ``start``, whole rollouts until the budget
+    is reached (:func:`rollout_frames`); ``start`` when it is past the budget already.
+
+    :param model: the run's model
+    :param budget: the frame budget
+    :param start: the frames trained already (a resumed run's checkpoint)
+    """
+    rollout = rollout_frames(model)
+    return start + max(0, -(-(budget - start) // rollout)) * rollout
+
+
+def _rounded(budget: int, target: int) -> str:
+    """The progress line's note on a budget rounded up to whole rollouts."""
+    return "" if target == budget else f" (the budget {budget} rounded up to whole rollouts)"
+
+
 def _hierarchy_stats(model: Any) -> dict[str, Any]:
     """Mean option length and intrinsic success rate of HIEM's last (up to 1,000) training options."""
     lengths, successes = getattr(model, "_option_lengths", None), getattr(model, "_option_successes", None)
@@ -355,14 +390,7 @@ def run_method(
         print(f"{spec.label}, seed {seed}: result exists ({result_path}), skipped", flush=True)
         return dict(json.loads(result_path.read_text()), skipped=True)
     folder.mkdir(parents=True, exist_ok=True)
-    if spec.timesteps:
-        budget = (
-            f"{spec.episodes} episodes (at most {spec.timesteps} frames)"
-            if spec.episodes
-            else f"{spec.timesteps} frames"
-        )
-        print(f"{spec.label}, seed {seed}: training {budget}", flush=True)
-    else:
+    if not spec.timesteps:
         print(f"{spec.label}: evaluating", flush=True)
     np.random.seed(seed)  # SB3's and HIEM's epsilon-greedy draw from numpy's global generator
     perception = make_env(settings, "hiem", True) if spec.perception else None
@@ -407,7 +435,10 @@ def run_method(
             if hasattr(model, "learning_starts"):
                 model.learning_starts = start_frames + settings.learning_starts
             print(f"{spec.label}, seed {seed}: resumed at {start_frames} frames ({checkpoint})", flush=True)
-        progress = ProgressCallback(f"{spec.label}, seed {seed}", spec.timesteps, settings.progress_freq, eval_cb)
+        target = trained_frames(model, spec.timesteps, start_frames)
+        budget = f"{spec.episodes} episodes (at most {target} frames)" if spec.episodes else f"{target} frames"
+        print(f"{spec.label}, seed {seed}: training {budget}{_rounded(spec.timesteps, target)}", flush=True)
+        progress = ProgressCallback(f"{spec.label}, seed {seed}", target, settings.progress_freq, eval_cb)
         callbacks: list[BaseCallback] = [eval_cb, progress]
         if settings.checkpoint_freq > 0:
             callbacks.append(
@@ -420,9 +451,9 @@ def run_method(
                     extra_state=lambda: eval_cb.extra_state(init),
                 )
             )
-        if spec.timesteps > start_frames and not eval_cb.out_of_episodes():
+        if target > start_frames and not eval_cb.out_of_episodes():
             model.learn(
-                spec.timesteps - start_frames,
+                target - start_frames,
                 callback=CallbackList(callbacks),
                 reset_num_timesteps=start_frames == 0,
             )

@@ -19,7 +19,8 @@ class MethodSpec:
     :param label: the row's name in the table
     :param kind: "oracle", "random", "a2c", "dqn", "oc" or "hiem"
     :param timesteps: training budget in env frames (0 for the untrained rows); with ``episodes``
-        it is only a cap
+        it is only a cap. A run trains it rounded up to whole rollouts
+        (:func:`~hiem_sb3.reproduce.runner.trained_frames`), and its progress lines say so
     :param kwargs: extra constructor arguments of the algorithm
     :param perception: train and evaluate on segmentation and depth predicted from RGB by the
         packaged perception network (:class:`hiem_envs.perception.PredictedPerception`)
