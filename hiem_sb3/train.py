@@ -16,8 +16,9 @@ Example::
 - ``--out`` receives ``config.yml`` (everything the run depends on), ``episodes.json`` (the
   fixed evaluation episodes), ``eval/evaluations.json`` (:class:`~hiem_sb3.ObjectSearchEvalCallback`
   every ``--eval-freq`` frames), ``best_model.zip`` (best SPL), ``logs/`` (CSV, and TensorBoard when
-  the ``tensorboard`` extra is installed), ``checkpoints/`` (every ``--save-freq`` frames),
-  ``model.zip`` and ``result.json`` (the final evaluation).
+  the ``tensorboard`` extra is installed), ``checkpoints/`` (every ``--save-freq`` frames and at
+  the last frame), ``model.zip`` and ``result.json``. The final result is the evaluation at the
+  last frame: the callback's own when it evaluated there, else one more on the same episodes.
 
 **Resuming**: ``hiem-train --out runs/x --resume`` continues a killed run from its last
 checkpoint: model and optimiser state, ``num_timesteps`` (so every schedule goes on where it
@@ -26,7 +27,8 @@ evaluations so far, the episodes in progress (replayed from their start) and, wi
 ``--save-replay-buffer``, the replay buffer. With the replay buffer the resumed run is the
 uninterrupted one, bit for bit, when each env is a separate process-local env (``--vec-env
 dummy``, the default for one env); without it, the buffer refills from the checkpoint on.
-Checkpoints are taken at the start of a rollout, where nothing is half-collected.
+Checkpoints are taken at the start of a rollout, where nothing is half-collected, and at the
+end. ``--resume`` on a finished run (``result.json`` written) says so and changes nothing.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ from hiem_sb3.common.checkpoints import (
     rng_state,
     set_rng_state,
 )
-from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
+from hiem_sb3.common.evaluation import Episode, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.metrics import METRIC_KEYS
 from hiem_sb3.common.optim import FlatRMSprop
@@ -616,7 +618,7 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     saved = _read_config(out)
     checkpoint = latest_checkpoint(out) if args.resume else None
     if args.resume:
-        if saved is None or checkpoint is None:
+        if saved is None or (checkpoint is None and not (out / "result.json").is_file()):
             raise TrainError(f"--resume: {str(out)!r} has no checkpoint to resume ({CHECKPOINTS}/{LATEST})")
         changed = [
             f"--{k.replace('_', '-')} {v!r} (the run has {saved.get(k)!r})"
@@ -631,6 +633,14 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
             changed.append("--hyperparams/--params (resuming keeps the run's)")
         if changed:
             raise TrainError(f"--resume: this command changes the run in {str(out)!r}: {'; '.join(changed)}")
+        finished = _finished_result(out, saved)
+        if finished is not None:
+            print(
+                f"hiem-train: the run in {out} is finished ({finished['num_timesteps']} of {saved.get('frames')} "
+                "frames, result.json written): nothing to resume, nothing changed",
+                flush=True,
+            )
+            return finished
     elif saved is not None or (out / CHECKPOINTS).exists():
         raise TrainError(f"--out {str(out)!r} already holds a run: pass --resume to continue it, or another --out")
     config = resolve_config(args, saved if args.resume else None)
@@ -676,7 +686,7 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     save_episodes(episodes_path, episodes)
     epsilon = config.eval_epsilon if config.algo in EPSILON_GREEDY else None
-    eval_cb = ObjectSearchEvalCallback(
+    eval_cb = FinalEvalCallback(
         eval_env,
         eval_freq=config.eval_freq,
         episodes=episodes,
@@ -709,9 +719,12 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
             progress_bar=progress,
         )
     wall = time.perf_counter() - began
+    # the final result is the evaluation at the last frame, the callback's own when it ran there
+    metrics = eval_cb.final_metrics(model)
+    if config.save_freq > 0 and ckpt_cb.last_save != model.num_timesteps:  # (learn ran: the callback has the model)
+        ckpt_cb.num_timesteps = model.num_timesteps
+        ckpt_cb.save()  # the last frame's checkpoint, with the final evaluation in its history
     model.save(out / "model.zip")
-    np.random.seed(config.seed)  # epsilon-greedy acting draws from numpy's global generator
-    metrics = evaluate(model, eval_env, episodes=episodes, deterministic=False, exploration_rate=epsilon)
     result = _plain(
         {
             "algo": config.algo,
@@ -725,13 +738,52 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     (out / "result.json").write_text(json.dumps(result, indent=1) + "\n")
     m = result["metrics"]
     print(
-        f"hiem-train: {model.num_timesteps} frames; final evaluation on {len(episodes)} episodes: "
+        f"hiem-train: final result, the evaluation at {model.num_timesteps} frames on {len(episodes)} episodes: "
         f"SR {m['success_rate']:.2f}, SPL {m['spl']:.3f}; wrote {out}/model.zip, result.json",
         flush=True,
     )
     venv.close()
     eval_env.close()
     return result
+
+
+class FinalEvalCallback(ObjectSearchEvalCallback):
+    """hiem-train's evaluation callback: its evaluation at the last frame is the run's final result."""
+
+    _forced = False
+
+    def _should_evaluate(self) -> bool:
+        return self._forced or super()._should_evaluate()
+
+    def final_metrics(self, model: BaseAlgorithm) -> dict[str, Any]:
+        """The evaluation at ``model``'s last frame: the one this callback ran there, else one run now,
+        logged, printed and recorded like every other (same episodes, same protocol).
+
+        :param model: the trained model
+        """
+        if getattr(self, "model", None) is None:
+            self.init_callback(model)  # learn() never ran (nothing was left to train)
+        self.num_timesteps = model.num_timesteps
+        if not self.evaluations or self.evaluations[-1]["timesteps"] != self.num_timesteps:
+            self._forced = True
+            try:
+                self._on_step()
+            finally:
+                self._forced = False
+        return self.last_metrics
+
+
+def _finished_result(out: Path, saved: dict[str, Any]) -> dict[str, Any] | None:
+    """The ``result.json`` of a run that trained all its frames, None if it has not finished."""
+    path = out / "result.json"
+    if not path.is_file():
+        return None
+    try:
+        result = json.loads(path.read_text())
+    except ValueError:
+        return None
+    done = isinstance(result, dict) and int(result.get("num_timesteps", 0)) >= int(saved.get("frames", 0))
+    return result if done else None
 
 
 def _check_dqn_buffer(venv: VecEnv, kwargs: dict[str, Any]) -> None:

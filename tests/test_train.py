@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import zipfile
 from pathlib import Path
 
@@ -12,6 +13,8 @@ import torch as th
 import yaml
 
 from hiem_sb3 import train
+from hiem_sb3.common import evaluation
+from hiem_sb3.common.metrics import METRIC_KEYS
 from hiem_sb3.train import ALGOS, ResumableCheckpointCallback, algo_kwargs, hyperparams_file, load_hyperparams
 
 from .conftest import tiny_spec
@@ -110,9 +113,63 @@ def test_every_algorithm_trains_evaluates_and_checkpoints(scene: Path, tmp_path:
     assert json.loads((out / "eval" / "evaluations.json").read_text())
     assert list((out / "logs").glob("*/progress.csv"))
     latest = json.loads((out / "checkpoints" / "latest.json").read_text())
-    assert latest["num_timesteps"] >= 40 and (out / "checkpoints" / latest["checkpoint"] / "state.pkl").is_file()
+    # a checkpoint at the last frame (100 is not a multiple of --save-freq 40)
+    assert latest["num_timesteps"] == result["num_timesteps"]
+    assert (out / "checkpoints" / latest["checkpoint"] / "state.pkl").is_file()
+    # the final result is an evaluation at the last frame, recorded with the others
+    assert [e["timesteps"] for e in result["evaluations"]][-1] == result["num_timesteps"]
+    last = {k: result["evaluations"][-1][k] for k in METRIC_KEYS}
+    assert json.dumps(last) == json.dumps({k: result["metrics"][k] for k in METRIC_KEYS})  # (NaN-safe)
     config = yaml.safe_load((out / "config.yml").read_text())
     assert config["algo"] == algo and config["env_kwargs"]["resolution"] == 16
+
+
+def _counting_episodes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the evaluation episodes played from now on (every evaluation goes through _EpisodeRunner.run)."""
+    played: list[int] = []
+    run = evaluation._EpisodeRunner.run
+
+    def counted(self, episode, index):
+        played.append(index)
+        return run(self, episode, index)
+
+    monkeypatch.setattr(evaluation._EpisodeRunner, "run", counted)
+    return played
+
+
+def test_the_final_result_is_the_last_evaluation(
+    scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    played = _counting_episodes(monkeypatch)
+    extra = ("--eval-freq", "40", "--save-freq", "40", "--no-progress")
+    result = train.run(command(scene, tmp_path, "hiem", tmp_path / "run", 120, *extra))
+    printed = capsys.readouterr().out
+    # the callback evaluated at 40, 80 and 120 (2 episodes each); the final result is its 120, not a fourth run
+    assert [e["timesteps"] for e in result["evaluations"]] == [40, 80, 120]
+    assert len(played) == 3 * 2
+    assert printed.count("Eval at 120 steps") == 1
+    spl_at_120 = re.findall(r"Eval at 120 steps: .*SPL (\d\.\d+)", printed)
+    final = re.findall(r"final result, the evaluation at 120 frames on 2 episodes: SR [\d.]+, SPL (\d\.\d+)", printed)
+    assert len(final) == 1 and final == spl_at_120 == [f"{result['metrics']['spl']:.3f}"], printed
+
+
+def test_resume_on_a_finished_run_changes_nothing(scene: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    extra = ("--eval-freq", "40", "--save-freq", "40", "--no-progress")
+    result = train.run(command(scene, tmp_path, "oc", out, 100, *extra))
+
+    def snapshot() -> dict[str, bytes]:
+        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    before = snapshot()
+    assert {"model.zip", "result.json"} <= before.keys()
+    capsys.readouterr()
+    again = train.run(["--out", str(out), "--resume", "--no-progress"])
+    assert "is finished (100 of 100 frames" in capsys.readouterr().out
+    assert again == result
+    after = snapshot()
+    assert after.keys() == before.keys()  # no new log folder, checkpoint or file
+    assert all(after[name] == before[name] for name in before), [n for n in before if after[n] != before[n]]
 
 
 def _interrupt_at(monkeypatch: pytest.MonkeyPatch, frames: int) -> None:
