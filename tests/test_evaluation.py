@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 from typing import Any
 
 import gymnasium as gym
@@ -108,6 +109,22 @@ def test_random_on_tiny_room(tiny: gym.Env) -> None:
     assert out["avg_steps"] > out["avg_min_steps"]
     again = evaluate(RandomPolicy(tiny, seed=0), tiny, n_episodes=20, seed=0)
     assert again["episodes"] == out["episodes"]  # seeded policy, fixed episodes: reproducible
+
+
+def test_the_result_prints_as_a_summary_and_keeps_its_records(tiny: gym.Env, capsys) -> None:
+    result = evaluate(RandomPolicy(tiny, seed=0), tiny, n_episodes=40, seed=0)
+    print(result)
+    printed = capsys.readouterr().out
+    assert len(printed.strip().splitlines()) <= 5 and len(printed) < 300, printed
+    assert f"spl={result['spl']:.3f}" in printed and "n_episodes=40" in printed and "40 records" in printed
+    assert "start_pose" not in printed  # no per-episode record
+    assert repr(result) == str(result) == printed.strip()
+    # still a dict, with every record: indexing, equality, JSON and pickling as before
+    assert isinstance(result, dict) and len(result["episodes"]) == 40
+    assert set(result["per_target"]) == {"television", "plant"}
+    plain = json.loads(json.dumps(result))
+    assert type(plain) is dict and plain["episodes"] == result["episodes"] and plain == dict(result)
+    assert pickle.loads(pickle.dumps(result)) == result
 
 
 def test_truncated_episodes_are_failures() -> None:

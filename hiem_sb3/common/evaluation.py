@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from hiem_sb3.common.metrics import DEFAULT_GAMMA, EpisodeRecord, summarize
+from hiem_sb3.common.metrics import DEFAULT_GAMMA, METRIC_KEYS, EpisodeRecord, summarize
 
 #: ``info`` keys :func:`evaluate` needs (ObjectSearch-v0 provides them).
 REQUIRED_INFO_KEYS = ("pose", "target_name", "is_success", "start_shortest_path_length")
@@ -29,6 +29,29 @@ REQUIRED_INFO_KEYS = ("pose", "target_name", "is_success", "start_shortest_path_
 EPISODES_FORMAT_VERSION = 1
 
 AnyEnv = gym.Env | VecEnv
+
+
+#: how :class:`EvaluationResult`'s summary writes each metric
+_SUMMARY_FORMATS = {"success_rate": ".2f", "avg_steps": ".1f", "avg_min_steps": ".1f", "spl": ".3f"}
+
+
+class EvaluationResult(dict[str, Any]):
+    """:func:`evaluate`'s result: a plain dict (keys, ``==``, JSON and pickling as before) that prints
+    as a one-line summary, without its per-episode records (``result["episodes"]`` keeps them;
+    ``dict(result)`` prints everything).
+    """
+
+    def __repr__(self) -> str:
+        parts = [f"{k}={self[k]:{_SUMMARY_FORMATS.get(k, '.3f')}}" for k in METRIC_KEYS if k in self]
+        if "n_episodes" in self:
+            parts.append(f"n_episodes={self['n_episodes']}")
+        if "per_target" in self:
+            parts.append(f"per_target=[{', '.join(self['per_target'])}]")
+        if "episodes" in self:
+            parts.append(f"episodes=<{len(self['episodes'])} records>")
+        return f"EvaluationResult({', '.join(parts)})"
+
+    __str__ = __repr__
 
 
 class PredictPolicy(Protocol):
@@ -287,7 +310,7 @@ def evaluate(
     deterministic: bool = True,
     gamma: float = DEFAULT_GAMMA,
     exploration_rate: float | None = None,
-) -> dict[str, Any]:
+) -> EvaluationResult:
     """Evaluate ``policy`` on fixed episodes of an ObjectSearch-v0 env, with the paper's metrics.
 
     The policy always gets a batch of one observation (as from a 1-env VecEnv) and its recurrent
@@ -305,9 +328,10 @@ def evaluate(
     :param exploration_rate: epsilon of epsilon-greedy policies (those with an ``exploration_rate``:
         DQN, HIEM, OptionCritic) for this evaluation, restored afterwards; use it with
         ``deterministic=False`` (0.05 is the DQN paper's evaluation epsilon). None: leave it
-    :return: ``success_rate``, ``avg_steps``, ``avg_min_steps``, ``spl``, ``avg_discounted_return``,
-        ``n_episodes``, ``per_target`` (target name -> the same metrics) and ``episodes`` (one dict
-        per episode: target, success, steps, min_steps, start_pose). AS/MS are NaN without successes.
+    :return: an :class:`EvaluationResult` (a dict that prints as one line): ``success_rate``,
+        ``avg_steps``, ``avg_min_steps``, ``spl``, ``avg_discounted_return``, ``n_episodes``,
+        ``per_target`` (target name -> the same metrics) and ``episodes`` (one dict per episode:
+        target, success, steps, min_steps, start_pose). AS/MS are NaN without successes.
     """
     if not callable(getattr(policy, "predict", None)):
         raise TypeError(f"policy must have an SB3-style predict(), got {type(policy).__name__}")
@@ -321,7 +345,7 @@ def evaluate(
     runner = _EpisodeRunner(policy, env, deterministic)
     with exploration(policy, exploration_rate):
         records = [runner.run(episode, i) for i, episode in enumerate(episodes)]
-    return summarize(records, gamma)
+    return EvaluationResult(summarize(records, gamma))
 
 
 @contextmanager
