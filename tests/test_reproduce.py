@@ -281,6 +281,15 @@ def test_batched_evaluation_matches_evaluate(quick_run: tuple[Path, dict]) -> No
         venv.close()
 
 
+def test_the_replay_holds_buffer_size_transitions_in_all() -> None:
+    for key in ("oc", "hiem"):  # HIEM's and OC's buffer_size counts all envs together, as DQN's does
+        spec = QUICK.methods[key]
+        venv = reproduce.make_vec(QUICK, spec, QUICK.n_envs, seed=0)
+        model = reproduce.build_model(spec, QUICK, venv)
+        assert model.replay_buffer.buffer_size * QUICK.n_envs == QUICK.buffer_size, key
+        venv.close()
+
+
 def test_vec_history_stacks_as_wrap_history() -> None:
     from hiem_sb3 import make_vec_env, wrap_history
 

@@ -229,13 +229,12 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
         )
     from hiem_sb3 import HIEM, OptionCritic
 
-    buffer = max(s.buffer_size // n_envs, 1)  # HIEM's and OC's buffer_size counts transitions per env
     policy_kwargs = {"net_arch": s.hidden, "resolution": MAP_RESOLUTION}
     if spec.kind == "oc":
         return OptionCritic(
             "MultiInputPolicy",
             env,
-            buffer_size=buffer,
+            buffer_size=s.buffer_size,
             exploration_fraction=s.exploration_fraction,
             policy_kwargs=policy_kwargs,
             **off_policy,
@@ -246,7 +245,7 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
     return HIEM(
         "MultiInputPolicy",
         env,
-        buffer_size=buffer,
+        buffer_size=s.buffer_size,
         concurrent_learner=s.concurrent_learner,
         alpha_warmup_episodes=s.alpha_warmup_episodes,
         alpha_decay_episodes=s.decay_episodes,
