@@ -467,7 +467,9 @@ def run_method(
         np.random.seed(seed)
         if evaluator is None:  # Oracle, Random: one env (they read its pose)
             assert single is not None
-            metrics = evaluate(model, single, episodes=episodes, deterministic=deterministic, exploration_rate=eps)
+            metrics: dict[str, Any] = evaluate(
+                model, single, episodes=episodes, deterministic=deterministic, exploration_rate=eps
+            )
         else:
             metrics = evaluate_batch(model, evaluator, episodes, deterministic, eps)
         protocols[name] = metrics
