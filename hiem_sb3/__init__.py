@@ -5,6 +5,7 @@ from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.vec_env import ObjectSearchVecEnv, make_vec_env
+from hiem_sb3.dqn import HindsightDQN, HindsightDQNPolicy
 from hiem_sb3.hiem import HIEM, HIEMPolicy
 from hiem_sb3.option_critic import OptionCritic, OptionCriticPolicy
 from hiem_sb3.pretrained import list_pretrained, load_pretrained, pretrained_info
@@ -16,6 +17,8 @@ __all__ = [
     "Episode",
     "HIEMPolicy",
     "HIEMTrunkExtractor",
+    "HindsightDQN",
+    "HindsightDQNPolicy",
     "ObjectSearchEvalCallback",
     "ObjectSearchVecEnv",
     "OptionCritic",
