@@ -51,7 +51,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import A2C, DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import CallbackList
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import LinearSchedule
@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None, help="torch device (default cpu)")
     p.add_argument("--num-threads", type=int, default=None, help="torch threads (default 1; 0: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (or lines, in a log file)")
     p.add_argument("--tensorboard", choices=("auto", "on", "off"), default="auto", help="TensorBoard logging")
     p.add_argument("-v", "--verbose", type=int, default=0, help="SB3 verbosity (0, 1, 2)")
     return p
@@ -648,7 +648,9 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.tensorboard == "on" and not tensorboard:
         raise TrainError("--tensorboard on needs the tensorboard package: pip install 'hiem[tensorboard]'")
     tensorboard = tensorboard and args.tensorboard != "off"
-    progress = not args.no_progress and _progress_bar_available()
+    # SB3's rich bar on a terminal; in a log file it draws only once, at the end: lines there instead
+    progress_bar = not args.no_progress and sys.stdout.isatty() and _progress_bar_available()
+    log_progress = not args.no_progress and not progress_bar
 
     if config.num_threads > 0:
         th.set_num_threads(config.num_threads)
@@ -712,11 +714,14 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     began = time.perf_counter()
     if remaining > 0:
+        callbacks: list[BaseCallback] = [eval_cb, ckpt_cb]
+        if log_progress:
+            callbacks.append(ProgressLinesCallback(config.frames))
         model.learn(
             remaining,
-            callback=CallbackList([eval_cb, ckpt_cb]),
+            callback=CallbackList(callbacks),
             reset_num_timesteps=checkpoint is None,
-            progress_bar=progress,
+            progress_bar=progress_bar,
         )
     wall = time.perf_counter() - began
     # the final result is the evaluation at the last frame, the callback's own when it ran there
@@ -745,6 +750,40 @@ def run(argv: Sequence[str] | None = None) -> dict[str, Any]:
     venv.close()
     eval_env.close()
     return result
+
+
+class ProgressLinesCallback(BaseCallback):
+    """Training progress as a line at each tenth of the frames, with the speed and the time left
+    (for a log file, where SB3's rich progress bar shows only at the end).
+
+    :param frames: the run's frame budget (``num_timesteps`` counts towards it, a resumed run's too)
+    :param parts: lines per run
+    """
+
+    def __init__(self, frames: int, parts: int = 10) -> None:
+        super().__init__()
+        self.frames, self.parts = frames, parts
+
+    def _on_training_start(self) -> None:
+        self._began, self._start = time.perf_counter(), self.num_timesteps
+        self._next = self._following(self.num_timesteps)
+
+    def _following(self, steps: int) -> int:
+        """The first line's frame after ``steps``."""
+        part = max(self.frames // self.parts, 1)
+        return (steps // part + 1) * part
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            rate = (self.num_timesteps - self._start) / max(time.perf_counter() - self._began, 1e-9)
+            left = max(self.frames - self.num_timesteps, 0) / max(rate, 1e-9)
+            print(
+                f"hiem-train: {self.num_timesteps:,} / {self.frames:,} frames "
+                f"({100 * self.num_timesteps / self.frames:.0f}%), {rate:,.0f} frames/s, {left / 60:.1f} min left",
+                flush=True,
+            )
+            self._next = self._following(self.num_timesteps)
+        return True
 
 
 class FinalEvalCallback(ObjectSearchEvalCallback):

@@ -102,10 +102,13 @@ def test_shipped_hyperparameters_are_the_authors() -> None:
 
 
 @pytest.mark.parametrize("algo", ALGOS)
-def test_every_algorithm_trains_evaluates_and_checkpoints(scene: Path, tmp_path: Path, algo: str) -> None:
+def test_every_algorithm_trains_evaluates_and_checkpoints(scene: Path, tmp_path: Path, algo: str, capsys) -> None:
     out = tmp_path / "run"
     extra = ("--eval-freq", "40", "--save-freq", "40", *(["--no-progress"] if algo != "hiem" else []))
     result = train.run(command(scene, tmp_path, algo, out, 100, *extra))
+    # progress: not a terminal here, so a line at each tenth of the frames instead of SB3's bar
+    progress = re.findall(r"hiem-train: (\d+) / 100 frames \((\d+)%\)", capsys.readouterr().out)
+    assert progress == ([(str(k), str(k)) for k in range(10, 101, 10)] if algo == "hiem" else [])
     assert result["num_timesteps"] >= 100 and 0.0 <= result["metrics"]["success_rate"] <= 1.0
     assert len(result["evaluations"]) >= 2  # ObjectSearchEvalCallback every 40 frames
     for name in ("model.zip", "best_model.zip", "result.json", "config.yml", "episodes.json"):
