@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -15,6 +16,7 @@ import torch as th
 
 from hiem_sb3 import reproduce
 from hiem_sb3.reproduce import FIGURE_METHODS, FULL, HDQN_PARTS, LAPTOP, PAPER, QUICK
+from hiem_sb3.reproduce.settings import _clean
 
 pytest.importorskip("hiem_envs")
 
@@ -391,3 +393,33 @@ def test_concurrent_learner_trains_the_hiem_class_runs_and_is_part_of_the_settin
     # acting one update period behind changes the results: a serial run may not join the folder
     with pytest.raises(SystemExit, match="concurrent_learner"):
         reproduce.run(["--quick", "--out", str(tmp_path), "--methods", "hiem"])
+
+
+def test_the_recipe_picks_the_dqn_rows_algorithm_and_is_part_of_the_settings(tmp_path: Path) -> None:
+    from stable_baselines3 import DQN
+
+    from hiem_sb3 import HindsightDQN
+    from hiem_sb3.reproduce.building import build_model, make_vec
+
+    spec = QUICK.methods["dqn"]
+    for recipe, cls in (("paper", DQN), ("efficient", HindsightDQN)):
+        settings = replace(QUICK, recipe=recipe)
+        venv = make_vec(settings, spec, 2, 0)
+        model = build_model(spec, settings, venv, 0)
+        assert type(model) is cls
+        venv.close()
+    # a folder of one recipe refuses a run of the other, naming the setting; folders from before
+    # recipes existed were the paper's
+    paper = _clean(asdict(replace(QUICK, recipe="paper")))
+    efficient = _clean(asdict(QUICK))
+    assert reproduce.settings_conflicts(paper, efficient, tmp_path) == ["recipe"]
+    older = {k: v for k, v in paper.items() if k != "recipe"}
+    assert reproduce.settings_conflicts(older, paper, tmp_path) == []
+    with pytest.raises(ValueError, match="valid"):
+        reproduce.recipe_of(replace(QUICK, recipe="fast"))
+
+
+def test_an_unknown_recipe_is_refused_naming_the_valid_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        reproduce.parse_args(["--recipe", "fast"])
+    assert "efficient" in capsys.readouterr().err

@@ -97,6 +97,7 @@ from hiem_sb3.reproduce.runner import (
 )
 from hiem_sb3.reproduce.settings import (
     BUDGETS,
+    DEFAULT_RECIPE,
     FIGURE_METHODS,
     FULL,
     HDQN_PARTS,
@@ -104,8 +105,11 @@ from hiem_sb3.reproduce.settings import (
     PAPER,
     PROTOCOLS,
     QUICK,
+    RECIPES,
     MethodSpec,
+    Recipe,
     Settings,
+    recipe_of,
     run_seeds,
     settings_conflicts,
 )
@@ -113,6 +117,7 @@ from hiem_sb3.reproduce.settings import (
 __all__ = [
     "BACKENDS",
     "BUDGETS",
+    "DEFAULT_RECIPE",
     "FIGURE_METHODS",
     "FULL",
     "HDQN_PARTS",
@@ -121,11 +126,14 @@ __all__ = [
     "PAPER",
     "PROTOCOLS",
     "QUICK",
+    "RECIPES",
+    "Recipe",
     "RAY_RETRIES",
     "CurveCallback",
     "MethodSpec",
     "ProgressCallback",
     "Settings",
+    "recipe_of",
     "VecHistory",
     "VecPredictedPerception",
     "base_vec_env",

@@ -18,15 +18,34 @@ from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
 from hiem_sb3.common.extractors import INPUT_KEYS, HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.replay_ratio import replay_ratio_kwargs
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
-from hiem_sb3.reproduce.settings import MethodSpec, Settings
+from hiem_sb3.reproduce.settings import MethodSpec, Settings, recipe_of
 
 #: side of HIEM's and OC's downsampled maps, and of the env's per-pose pooled keys that spare them the downsampling
 MAP_RESOLUTION = 10
 
 
+def stacks_history(settings: Settings, kind: str) -> bool:
+    """Whether a kind's env stacks the frame history: SB3's DQN and A2C need it done for them,
+    HIEM, OC and HindsightDQN keep their own.
+
+    :param settings: the run's settings (its recipe picks the DQN row's algorithm)
+    :param kind: the method kind
+    """
+    return kind == "a2c" or (kind == "dqn" and recipe_of(settings).dqn == "sb3")
+
+
+def reads_pooled_maps(settings: Settings, kind: str) -> bool:
+    """Whether a kind reads the env's per-pose pooled maps (HIEM, OC, HindsightDQN).
+
+    :param settings: the run's settings
+    :param kind: the method kind
+    """
+    return kind in ("hiem", "oc") or (kind == "dqn" and recipe_of(settings).dqn == "hindsight")
+
+
 def make_env(settings: Settings, kind: str, perception: bool = False) -> gym.Env:
-    """One env for ``kind`` (figures, the untrained rows): DQN and A2C get HIEM's inputs with a
-    4-frame history (the others stack themselves).
+    """One env for ``kind`` (figures, the untrained rows): SB3's DQN and A2C get HIEM's inputs with a
+    4-frame history (the others stack themselves, :func:`stacks_history`).
 
     :param settings: the run's settings
     :param kind: the method kind
@@ -43,7 +62,7 @@ def make_env(settings: Settings, kind: str, perception: bool = False) -> gym.Env
         from hiem_envs.perception import PredictedPerception
 
         env = PredictedPerception(env)
-    return wrap_history(env) if kind in ("dqn", "a2c") else env
+    return wrap_history(env) if stacks_history(settings, kind) else env
 
 
 class VecHistory(VecEnvWrapper):
@@ -165,14 +184,14 @@ def make_vec(settings: Settings, spec: MethodSpec, n_envs: int, seed: int, perce
         "max_episode_steps": settings.max_episode_steps,
         "cache": "disk",
     }
-    if spec.kind in ("hiem", "oc") and not spec.perception:  # pooled maps are ground truth
+    if reads_pooled_maps(settings, spec.kind) and not spec.perception:  # pooled maps are ground truth
         kwargs["pooled_resolution"] = MAP_RESOLUTION
     venv = make_vec_env("ObjectSearch-v0", n_envs=n_envs, seed=seed, env_kwargs=kwargs)
     if spec.perception:
         if perception is None:
             raise ValueError(f"row {spec.label!r} needs a PredictedPerception env (perception=)")
         venv = VecPredictedPerception(venv, perception)
-    return VecHistory(venv) if spec.kind in ("dqn", "a2c") else venv
+    return VecHistory(venv) if stacks_history(settings, spec.kind) else venv
 
 
 def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -> Any:
@@ -205,6 +224,21 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
         "features_extractor_kwargs": {"hidden": s.hidden},
         "net_arch": [],
     }
+    recipe = recipe_of(s)
+    if spec.kind == "dqn" and recipe.dqn == "hindsight":
+        from hiem_sb3 import HindsightDQN
+
+        ratio = s.replay_ratio if recipe.dqn_replay_ratio is None else recipe.dqn_replay_ratio
+        # HindsightDQN's own defaults (learning rate, target period, exploration) are the recipe's
+        knobs = replay_ratio_kwargs(ratio, n_envs, s.batch_size)
+        kwargs = {"seed": seed, "learning_starts": s.learning_starts, **knobs}
+        return HindsightDQN(
+            "MultiInputPolicy",
+            env,
+            buffer_size=recipe.dqn_buffer_size or s.dqn_buffer_size,
+            policy_kwargs={"net_arch": s.hidden, "resolution": MAP_RESOLUTION},
+            **{**kwargs, **recipe.dqn_kwargs, **spec.kwargs},
+        )
     if spec.kind == "dqn":
         return DQN(
             "MultiInputPolicy",

@@ -20,7 +20,17 @@ from hiem_sb3.reproduce.backends import BACKENDS, run_methods
 from hiem_sb3.reproduce.building import make_env
 from hiem_sb3.reproduce.report import make_table, plot_curves, plot_trajectories, summarize_row
 from hiem_sb3.reproduce.runner import figure_episode, saved_runs, with_stages
-from hiem_sb3.reproduce.settings import BUDGETS, FULL, PROTOCOLS, Settings, _clean, _rows, settings_conflicts
+from hiem_sb3.reproduce.settings import (
+    BUDGETS,
+    DEFAULT_RECIPE,
+    FULL,
+    PROTOCOLS,
+    RECIPES,
+    Settings,
+    _clean,
+    _rows,
+    settings_conflicts,
+)
 
 #: the command line's description
 DESCRIPTION = "Reproduce the paper's Table I (and Fig. 3) on ``ObjectSearch-v0``'s apartment preset."
@@ -40,6 +50,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "(the authors' episode counts)",
     )
     parser.add_argument("--quick", action="store_true", help="alias of --budget quick")
+    parser.add_argument(
+        "--recipe",
+        choices=list(RECIPES),
+        default=DEFAULT_RECIPE,
+        help="how the learned rows learn: efficient (the remedies that make RL learn the apartment; default) or "
+        "paper (the authors' rules)",
+    )
     parser.add_argument("--methods", default=None, help=f"comma-separated rows (default all): {','.join(FULL.methods)}")
     parser.add_argument("--out", default="reproduce_out", help="output folder (default reproduce_out)")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds (default 0,1,2; quick: 0)")
@@ -107,6 +124,7 @@ def choose_settings(args: argparse.Namespace) -> Settings:
         settings = replace(settings, n_eval_episodes=args.episodes)
     if args.concurrent_learner:
         settings = replace(settings, concurrent_learner=True)
+    settings = replace(settings, recipe=args.recipe)
     if args.frames is not None:
         if args.frames < 3:
             raise SystemExit(f"--frames must be at least 3 (a third goes to the proxy stage), got {args.frames}")

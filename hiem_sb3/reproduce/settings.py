@@ -45,6 +45,47 @@ class MethodSpec:
 
 
 @dataclass(frozen=True)
+class Recipe:
+    """How the learned rows learn: the paper's rules, or the remedies under which RL learns the apartment.
+
+    :param name: "paper" or "efficient"
+    :param dqn: the DQN row's algorithm: "sb3" (SB3's one-step DQN with HIEM's trunk and RMSProp, the
+        paper's) or "hindsight" (:class:`~hiem_sb3.HindsightDQN`, same network and inputs)
+    :param dqn_replay_ratio: the DQN row's sampled transitions per env frame (None: ``Settings.replay_ratio``)
+    :param dqn_kwargs: the DQN row's extra constructor arguments
+    :param dqn_buffer_size: the DQN row's replay capacity in transitions (None: ``Settings.dqn_buffer_size``)
+    """
+
+    name: str
+    dqn: str = "sb3"
+    dqn_replay_ratio: float | None = None
+    dqn_kwargs: dict[str, Any] = field(default_factory=dict)
+    dqn_buffer_size: int | None = None
+
+
+#: The recipes (``hiem-reproduce --recipe``). "efficient" is HindsightDQN's defaults (n-step returns,
+#: hindsight relabelling over the scene's targets, observed-return lower bounds, gamma 0.95, Adam) at
+#: replay ratio 4, the ladder's best rung (``benchmarks/dqn_ladder.py``, README "A recipe under which RL
+#: learns"). The HIEM-class rows learn by the paper's rules under both recipes.
+RECIPES: dict[str, Recipe] = {
+    "paper": Recipe("paper"),
+    "efficient": Recipe("efficient", dqn="hindsight", dqn_replay_ratio=4.0, dqn_buffer_size=200_000),
+}
+#: the default recipe (``hiem-reproduce`` without ``--recipe``)
+DEFAULT_RECIPE = "efficient"
+
+
+def recipe_of(settings: Settings) -> Recipe:
+    """The :class:`Recipe` a run's settings name, with a clear error for an unknown name.
+
+    :param settings: the run's settings
+    """
+    if settings.recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {settings.recipe!r}; valid: {sorted(RECIPES)}")
+    return RECIPES[settings.recipe]
+
+
+@dataclass(frozen=True)
 class Settings:
     """Everything the reproduction depends on.
 
@@ -84,6 +125,7 @@ class Settings:
     :param checkpoint_freq: env frames between a training run's checkpoints (``--resume``); 0: none
     :param concurrent_learner: HIEM-class runs (proxy stage, h-DQN, the HIEM rows) do their gradient
         steps in a second process (``HIEM(concurrent_learner=True)``; for ``--jobs 1``)
+    :param recipe: how the learned rows learn, a key of :data:`RECIPES` ("efficient" or "paper")
     :param methods: the rows and stages, in the paper's order (a stage before the rows that start from it)
     """
 
@@ -115,6 +157,7 @@ class Settings:
     progress_freq: int = 50_000
     checkpoint_freq: int = 100_000
     concurrent_learner: bool = False
+    recipe: str = DEFAULT_RECIPE
     methods: dict[str, MethodSpec] = field(default_factory=dict)
 
 
@@ -268,8 +311,10 @@ def settings_conflicts(previous: dict[str, Any], current: dict[str, Any], out: P
     :param current: this run's settings, JSON-safe
     :param out: the folder
     """
-    # a setting added since the folder was written had its default value then
+    # a setting added since the folder was written had its default value then; a folder from
+    # before recipes existed was trained by the paper's rules
     defaults = {k: v for k, v in _clean(asdict(Settings())).items() if k not in ("methods", "seeds")}
+    defaults["recipe"] = "paper"
     changed = sorted(
         k
         for k in set(previous) | set(current)
