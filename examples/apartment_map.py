@@ -19,11 +19,12 @@ def main() -> None:
     parser.add_argument("--scene", default="apartment")
     parser.add_argument("--target", default="music_player")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resolution", type=int, default=40, help="the camera's pixels (docs/apartment_views.png: 32)")
     parser.add_argument("--out", default="apartment_map.png")
     parser.add_argument("--views", default=None, help="also write the start view (rgb | segmentation | depth) here")
     args = parser.parse_args()
 
-    env = gym.make("ObjectSearch-v0", scene=args.scene)
+    env = gym.make("ObjectSearch-v0", scene=args.scene, resolution=args.resolution)
     obs, info = env.reset(seed=args.seed, options={"target": args.target})
     start_obs = obs
     base = env.unwrapped
@@ -36,8 +37,7 @@ def main() -> None:
         done = terminated or truncated
     shortest = info["start_shortest_path_length"]
     print(f"{args.target}: {len(trajectory) - 1} actions from {trajectory[0]} (shortest: {shortest})")
-    base.reset(options={"target": args.target, "start_pose": trajectory[0]})
-    save_png(args.out, base.top_down_map(trajectory=trajectory))
+    save_png(args.out, base.top_down_map(trajectory=trajectory, agent="Oracle (shortest path)"))
     print(f"wrote {args.out}")
     if args.views:
         save_png(args.views, _views(start_obs, base.camera.max_depth))

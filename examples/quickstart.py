@@ -16,12 +16,12 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 
 import hiem_envs  # registers ObjectSearch-v0
 from hiem_envs.viz import save_png
 from hiem_sb3 import HIEM, OraclePolicy, RandomPolicy, evaluate, make_episodes
 from hiem_sb3.common.evaluation import exploration
+from hiem_sb3.reproduce import rollout
 
 
 def _row(name: str, r: dict) -> str:
@@ -82,19 +82,13 @@ def studio_hiem(out_dir: Path, steps: int, episodes: int, seed: int) -> None:
 
 
 def _draw_trajectory(model: HIEM, env: gym.Env, episode, path: Path) -> None:  # type: ignore[no-untyped-def]
-    obs, info = env.reset(options={"target": episode.target, "start_pose": episode.start_pose})
-    poses, subgoals, state, start, done = [info["pose"]], [], None, True, False
-    while not done:
-        batch = {k: np.asarray(v)[None] for k, v in obs.items()}
-        action, state = model.predict(batch, state, np.array([start]), deterministic=False)
-        subgoals.append(int(model.subgoal_labels(state)[0]))
-        obs, _, terminated, truncated, info = env.step(int(action[0]))
-        poses.append(info["pose"])
-        start, done = False, terminated or truncated
-    env.reset(options={"target": episode.target, "start_pose": episode.start_pose})
-    save_png(path, env.unwrapped.top_down_map(trajectory=poses, subgoals=subgoals))  # type: ignore[attr-defined]
-    names = [hiem_envs.LABELS[s] if s >= 0 else "random" for s in dict.fromkeys(subgoals)]
-    print(f"\nwrote {path}: {len(poses) - 1} steps, sub-goals {names}")
+    played = rollout(model, env, episode)  # the poses and the running sub-goal of one episode
+    picture = env.unwrapped.top_down_map(  # type: ignore[attr-defined]
+        trajectory=played["poses"], subgoals=played["subgoals"], agent="HIEM, epsilon 0.05"
+    )
+    save_png(path, picture)
+    names = [hiem_envs.LABELS[s] if s >= 0 else "random" for s in dict.fromkeys(played["subgoals"])]
+    print(f"\nwrote {path}: {played['steps']} steps, sub-goals {names}")
 
 
 def main() -> None:

@@ -434,23 +434,26 @@ class ObjectSearchEnv(gym.Env[ObsType, np.int64]):
         return [a for a in range(N_ACTIONS) if dist[self.grid.next_pose[index, a]] == dist[index] - 1]
 
     def top_down_map(
-        self, trajectory: list[tuple[int, int, int]] | None = None, subgoals: list[int] | None = None, scale: int = 60
+        self,
+        trajectory: list[tuple[int, int, int]] | None = None,
+        subgoals: list[int] | None = None,
+        scale: int = 60,
+        *,
+        agent: str | None = None,
+        title: bool | str = True,
+        legend: bool = True,
     ) -> np.ndarray:
-        """A top-down picture (RGB uint8) of the scene, the robot and optionally a trajectory.
+        """A top-down picture (RGB uint8) of the scene and the current target's goal cells, with the robot or
+        a trajectory (start and end marked); see :func:`hiem_envs.viz.render_map`.
 
         :param trajectory: poses visited, in order
-        :param subgoals: sub-goal label per pose of ``trajectory`` (segments are coloured by it)
+        :param subgoals: the running sub-goal of each step (or pose) of ``trajectory``; each step takes its
+            sub-goal's map colour
         :param scale: pixels per metre
+        :param agent: who walked the path, first in the title
+        :param title: True: scene, target, steps, shortest path and outcome; a string: that text; False: none
+        :param legend: draw a legend of what is drawn
         """
-        from hiem_envs.viz import draw_map
+        from hiem_envs.viz import env_picture
 
-        goals = self.goal_masks[self._target].reshape(-1, N_HEADINGS).any(axis=1)
-        return draw_map(
-            self.spec_scene,
-            self.grid,
-            robot=self.pose,
-            trajectory=trajectory,
-            subgoals=subgoals,
-            goal_cells=self.grid.cells[goals],
-            scale=scale,
-        )
+        return env_picture(self, trajectory, subgoals, scale, agent=agent, title=title, legend=legend).image
