@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from torch.nn import functional as F
 
 import hiem_envs
 from hiem_envs.envs.object_search import ObjectSearchEnv
@@ -30,6 +31,7 @@ from hiem_envs.perception import (
     save_checkpoint,
 )
 from hiem_envs.perception.train import TrainConfig, evaluate, fit, main, perception_loss
+from hiem_envs.perception.wrapper import MAX_SCALE, check_resolution, servable_resolutions, upsample_by_label
 from tests.conftest import tiny_spec
 
 RES = 16
@@ -202,7 +204,7 @@ def test_missing_and_mismatched_checkpoints_are_clear(tmp_path: Path, tiny_ckpt:
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         PredictedPerception(env, tmp_path / "nope.pt")
     big = save_checkpoint(tmp_path / "big.pt", PerceptionNet(PerceptionConfig(resolution=32, width=4)))
-    with pytest.raises(CheckpointError, match=r"resolution 32 \(expected 16\)"):
+    with pytest.raises(CheckpointError, match=r"big.pt' is 32 px and serves resolutions 32 to 64, got 16"):
         PredictedPerception(env, big)
     labels = save_checkpoint(tmp_path / "labels.pt", PerceptionNet(PerceptionConfig(resolution=RES, n_labels=7)))
     with pytest.raises(CheckpointError, match=r"n_labels 7 \(expected 41\)"):
@@ -242,3 +244,93 @@ def test_packaged_checkpoint_matches_the_default_env() -> None:
     model, state = load_checkpoint(None, resolution=32, n_labels=hiem_envs.N_LABELS, max_depth=10.0)
     assert model.config.resolution == 32 and "test" in state["metrics"]
     assert DEFAULT_CHECKPOINT.stat().st_size < 5_000_000
+
+
+def test_resolutions_the_model_cannot_serve_are_refused_before_any_work(tiny_ckpt: Path) -> None:
+    assert servable_resolutions(RES) == range(RES, MAX_SCALE * RES + 1)
+    check_resolution(RES, RES)
+    check_resolution(RES, MAX_SCALE * RES)
+    for side in (RES - 8, MAX_SCALE * RES + 8):
+        env = gym.make("ObjectSearch-v0", scene=tiny_spec(), resolution=side)
+        with pytest.raises(CheckpointError, match=f"is {RES} px and serves resolutions {RES} to {MAX_SCALE * RES}"):
+            PredictedPerception(env, tiny_ckpt)
+        env.close()
+        venv = gym.vector.SyncVectorEnv([lambda side=side: ObjectSearchEnv(scene=tiny_spec(), resolution=side)])
+        with pytest.raises(CheckpointError, match=f"got {side}; train one at {side} px"):
+            PredictedPerceptionVector(venv, tiny_ckpt)
+        venv.close()
+    model = load_checkpoint(tiny_ckpt)[0]
+    with pytest.raises(CheckpointError, match="serves resolutions"):
+        predict_batch(model, np.zeros((1, RES - 8, RES - 8, 3), dtype=np.uint8))
+    with pytest.raises(ValueError, match=r"\(N, H, H, 3\)"):
+        predict_batch(model, np.zeros((1, RES, RES + 8, 3), dtype=np.uint8))
+
+
+def test_upsample_by_label_is_bilinear_within_a_region_and_keeps_edges() -> None:
+    values = torch.rand(2, 8, 8, generator=torch.Generator().manual_seed(0))
+    same = torch.zeros(2, 8, 8, dtype=torch.long)
+    want = F.interpolate(values[:, None], size=(13, 13), mode="bilinear", align_corners=False)[:, 0]
+    torch.testing.assert_close(upsample_by_label(values, same, torch.zeros(2, 13, 13, dtype=torch.long)), want)
+    # an object (label 1, value 1) on the left half of a wall (label 0, value 5): no blending across the edge
+    values = torch.full((1, 8, 8), 5.0)
+    values[:, :, :4] = 1.0
+    labels = (values == 1.0).long()
+    out_labels = torch.zeros(1, 12, 12, dtype=torch.long)
+    out_labels[:, :, :6] = 1
+    out = upsample_by_label(values, labels, out_labels)
+    torch.testing.assert_close(out, torch.where(out_labels == 1, 1.0, 5.0))
+    plain = F.interpolate(values[:, None], size=(12, 12), mode="bilinear", align_corners=False)[0, 0]
+    assert plain[0, 5] > 1.0  # where plain bilinear blends
+
+
+def test_resized_route_serves_larger_images_consistently(tiny_ckpt: Path) -> None:
+    side = RES + 8
+    env = ObjectSearchEnv(scene=tiny_spec(), resolution=side)
+    wrapped = PredictedPerception(env, tiny_ckpt)
+    assert wrapped.observation_space == env.observation_space
+    obs, _ = wrapped.reset(seed=0)
+    assert obs["segmentation"].shape == (side, side) and wrapped.observation_space.contains(obs)
+    rgb = env.table.rgb
+    assert rgb is not None
+    model = wrapped.model
+    seg, depth = predict_batch(model, rgb[:20], batch_size=7)
+    # the memoised single-image path (as hiem-reproduce's VecPredictedPerception calls it) gives the same
+    for i in (0, 5, 19, 5):
+        one_seg, one_depth = wrapped.predict(rgb[i])
+        np.testing.assert_array_equal(one_seg, seg[i])
+        np.testing.assert_allclose(one_depth, depth[i], rtol=1e-5)
+    venv = PredictedPerceptionVector(
+        gym.vector.SyncVectorEnv([lambda: ObjectSearchEnv(scene=tiny_spec(), resolution=side)]), tiny_ckpt
+    )
+    vobs, _ = venv.reset(seed=0)
+    np.testing.assert_array_equal(vobs["segmentation"][0], obs["segmentation"])
+    venv.close()
+    # averaged with its mirror image, the prediction of a mirrored image is the mirrored prediction
+    flip_seg, flip_depth = predict_batch(model, rgb[:20, :, ::-1])
+    assert (flip_seg[:, :, ::-1] == seg).mean() > 0.999
+    np.testing.assert_allclose(flip_depth[:, :, ::-1], depth, rtol=1e-4)
+    plain_seg, plain_depth = predict_batch(model, rgb[:20], mirror=False)
+    assert not np.allclose(plain_depth, depth)
+    wrapped.close()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.exists(), reason="no packaged checkpoint")
+def test_packaged_model_on_the_default_env(one_thread: None) -> None:
+    env = gym.make("ObjectSearch-v0")
+    wrapped = PredictedPerception(env)
+    assert wrapped.observation_space == env.observation_space
+    assert wrapped.observation_space["rgb"].shape == (40, 40, 3)
+    obs, _ = wrapped.reset(seed=0)
+    assert wrapped.observation_space.contains(obs)
+    for action in (0, 4, 4, 1, 5):
+        obs, *_ = wrapped.step(action)
+        assert wrapped.observation_space.contains(obs)
+    # close to the ground truth (test scenes: pixel accuracy 0.988, AbsRel 0.096)
+    table = env.unwrapped.table
+    assert table.rgb is not None and table.segmentation is not None and table.depth is not None
+    idx = np.random.default_rng(0).choice(len(table.rgb), size=64, replace=False)
+    seg, depth = zip(*(wrapped.predict(table.rgb[i]) for i in idx), strict=True)
+    assert (np.stack(seg) == table.segmentation[idx]).mean() > 0.9
+    assert np.median(np.abs(np.stack(depth) - table.depth[idx]) / table.depth[idx]) < 0.1
+    wrapped.close()

@@ -7,6 +7,8 @@
 - :class:`PredictedPerception` wraps an ``ObjectSearch-v0`` env so that its ``segmentation``
   and ``depth`` observations are the network's predictions (``PredictedPerceptionVector`` for
   Gymnasium vector envs; ``hiem_envs.perception.sb3.VecPredictedPerception`` for SB3 VecEnvs).
+  A model serves its own image side and larger ones up to twice it by resizing
+  (:func:`servable_resolutions`): the packaged 32-px model serves the default 40-px env.
 
 The packaged ``perception_32.pt`` (60 training scenes; ``python -m hiem_envs.perception.train --epochs 15
 --threads 2``, then ``--resume --epochs 25``, which restarts the cosine schedule over 25 epochs; the
@@ -26,7 +28,13 @@ from hiem_envs.perception.checkpoint import (
 from hiem_envs.perception.dataset import DatasetConfig, PerceptionSplit, generate_dataset, load_split, render_scene
 from hiem_envs.perception.metrics import PerceptionMetrics
 from hiem_envs.perception.model import PerceptionConfig, PerceptionNet
-from hiem_envs.perception.wrapper import PredictedPerception, PredictedPerceptionVector, predict_batch
+from hiem_envs.perception.wrapper import (
+    PredictedPerception,
+    PredictedPerceptionVector,
+    check_resolution,
+    predict_batch,
+    servable_resolutions,
+)
 
 __all__ = [
     "DEFAULT_CHECKPOINT",
@@ -38,6 +46,7 @@ __all__ = [
     "PerceptionSplit",
     "PredictedPerception",
     "PredictedPerceptionVector",
+    "check_resolution",
     "generate_dataset",
     "load_checkpoint",
     "load_split",
@@ -45,4 +54,5 @@ __all__ = [
     "read_checkpoint",
     "render_scene",
     "save_checkpoint",
+    "servable_resolutions",
 ]

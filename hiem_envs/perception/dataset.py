@@ -118,6 +118,40 @@ def write_npz(path: str | os.PathLike[str], arrays: dict[str, np.ndarray]) -> No
     os.replace(tmp, path)
 
 
+def render_split(
+    scenes: Sequence[int | SceneSpec], config: DatasetConfig, split_index: int, progress: bool = False, desc: str = ""
+) -> dict[str, np.ndarray]:
+    """Frames of one split: ``config.poses_per_scene`` free poses drawn per scene, float32 depth.
+
+    The poses drawn depend on ``config.seed``, the split and the scene's place in it, not on the
+    resolution, so a split rendered at another resolution shows the same views.
+
+    :param scenes: the split's scenes (int seeds or specs)
+    :param config: what to render (resolution, depth clipping, poses per scene, seed)
+    :param split_index: the split's index in :data:`SPLITS` (seeds the pose draws)
+    :param progress: show a tqdm progress bar
+    :param desc: the progress bar's text
+    """
+    rgbs, segs, depths, scene_ids, pose_ids = [], [], [], [], []
+    for i, scene in enumerate(_progress(scenes, desc, progress)):
+        rgb, seg, depth = render_scene(scene, config.resolution, config.max_depth)
+        rng = np.random.default_rng([config.seed, split_index, i])
+        n = rgb.shape[0]
+        idx = np.sort(rng.choice(n, size=min(n, config.poses_per_scene), replace=False))
+        rgbs.append(rgb[idx])
+        segs.append(seg[idx])
+        depths.append(depth[idx])
+        scene_ids.append(np.full(len(idx), scene if isinstance(scene, int) else -1, dtype=np.int64))
+        pose_ids.append(idx.astype(np.int32))
+    return {
+        "rgb": np.concatenate(rgbs),
+        "segmentation": np.concatenate(segs),
+        "depth": np.concatenate(depths),
+        "scene": np.concatenate(scene_ids),
+        "pose": np.concatenate(pose_ids),
+    }
+
+
 def generate_dataset(
     out_dir: str | os.PathLike[str],
     config: DatasetConfig | None = None,
@@ -138,25 +172,9 @@ def generate_dataset(
     paths: dict[str, Path] = {}
     meta: dict[str, Any] = {"format": DATASET_FORMAT, "version": DATASET_FORMAT_VERSION, "config": asdict(config)}
     for split_index, split in enumerate(SPLITS):
-        rgbs, segs, depths, scene_ids, pose_ids = [], [], [], [], []
         items = list(split_scenes[split])
-        for i, scene in enumerate(_progress(items, f"rendering {split}", progress)):
-            rgb, seg, depth = render_scene(scene, config.resolution, config.max_depth)
-            rng = np.random.default_rng([config.seed, split_index, i])
-            n = rgb.shape[0]
-            idx = np.sort(rng.choice(n, size=min(n, config.poses_per_scene), replace=False))
-            rgbs.append(rgb[idx])
-            segs.append(seg[idx])
-            depths.append(depth[idx].astype(np.float16))
-            scene_ids.append(np.full(len(idx), scene if isinstance(scene, int) else -1, dtype=np.int64))
-            pose_ids.append(idx.astype(np.int32))
-        arrays = {
-            "rgb": np.concatenate(rgbs),
-            "segmentation": np.concatenate(segs),
-            "depth": np.concatenate(depths),
-            "scene": np.concatenate(scene_ids),
-            "pose": np.concatenate(pose_ids),
-        }
+        arrays = render_split(items, config, split_index, progress, f"rendering {split}")
+        arrays["depth"] = arrays["depth"].astype(np.float16)
         paths[split] = out / f"{split}.npz"
         write_npz(paths[split], arrays)
         meta[split] = {

@@ -27,6 +27,7 @@ from hiem_envs.perception.checkpoint import DEFAULT_CHECKPOINT, check_config, lo
 from hiem_envs.perception.dataset import DatasetConfig, PerceptionSplit, generate_dataset, load_split
 from hiem_envs.perception.metrics import PerceptionMetrics
 from hiem_envs.perception.model import MIN_DEPTH, PerceptionConfig, PerceptionNet
+from hiem_envs.perception.wrapper import predict_batch
 
 
 @dataclass
@@ -125,19 +126,25 @@ def perception_loss(
     return loss, parts
 
 
-def evaluate(model: PerceptionNet, split: PerceptionSplit, batch_size: int = 512) -> dict[str, Any]:
+def evaluate(
+    model: PerceptionNet, split: PerceptionSplit, batch_size: int = 512, mirror: bool = True
+) -> dict[str, Any]:
     """Metrics of the model on a split (mIoU over labels present, pixel accuracy, AbsRel, RMSE).
+
+    The split may be at any side the model serves (:func:`~hiem_envs.perception.wrapper.predict_batch`
+    resizes), and is scored at its own side.
 
     :param model: the network (evaluated in eval mode; its mode is restored)
     :param split: the frames
     :param batch_size: frames per forward pass
+    :param mirror: when resizing, average the predictions of each image and of its mirror image
     """
     was_training = model.training
     model.eval()
     metrics = PerceptionMetrics(model.config.n_labels)
     try:
         for idx in split.batches(batch_size):
-            seg, depth = model.predict(split.rgb[idx])
+            seg, depth = predict_batch(model, split.rgb[idx], batch_size, mirror)
             metrics.update(seg, split.segmentation[idx], depth, split.depth[idx])
     finally:
         model.train(was_training)
