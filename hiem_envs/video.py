@@ -36,7 +36,7 @@ def save_video(
 ) -> int:
     """Write RGB frames (all of one size) as an MP4 (OpenCV's ``mp4v``) or a GIF, by the file's suffix.
 
-    An MP4 is written as the frames come; a GIF keeps them in memory until the end (0.4 MB a frame of
+    An MP4 is written as the frames come; a GIF keeps them in memory until the end (1.2 MB a frame of
     ``hiem-video``'s apartment), so long episodes suit MP4 better.
 
     :param path: a ``.mp4`` or ``.gif`` file
