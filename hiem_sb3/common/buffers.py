@@ -20,6 +20,7 @@ from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
 from hiem_envs.memory import check_memory
+from hiem_sb3.common.hindsight import NOT_REACHED, relabel_targets, steps_to_first_hit
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 
 
@@ -91,6 +92,11 @@ class HIEMReplayBuffer(ReplayBuffer):
     :param history: frames per stacked observation
     :param n_subgoals: number of sub-goals including "random" (default: catalogue's + 1)
     :param gamma: discount of the observed returns (``returns``), written when an episode ends
+    :param target_ids: the scene's target label ids, for hindsight relabelling (``add(hits=...)``
+        then records which of them each next frame shows at its success threshold)
+    :param hindsight_fraction: share of sampled rows replayed for another target of the scene, with
+        that target's reward, termination and observed return (0: none, the paper's)
+    :param future_fraction: share of the relabelled rows that take a target their episode reached
     """
 
     def __init__(
@@ -106,6 +112,9 @@ class HIEMReplayBuffer(ReplayBuffer):
         history: int = HISTORY_LENGTH,
         n_subgoals: int | None = None,
         gamma: float = 0.99,
+        target_ids: tuple[int, ...] = (),
+        hindsight_fraction: float = 0.0,
+        future_fraction: float = 0.5,
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("HIEMReplayBuffer shares frames already; optimize_memory_usage must be False")
@@ -114,6 +123,8 @@ class HIEMReplayBuffer(ReplayBuffer):
         assert isinstance(target_space, spaces.Discrete)
         n_labels = int(target_space.n)
         n_subgoals = n_subgoals or len(default_subgoal_label_ids(n_labels)) + 1
+        if hindsight_fraction > 0 and not target_ids:
+            raise ValueError("hindsight relabelling needs the scene's target label ids (target_ids)")
         # before any array exists: a refused size leaves nothing half-built
         check_memory(
             lambda buffer_size, history: self.memory_needed(
@@ -153,6 +164,12 @@ class HIEMReplayBuffer(ReplayBuffer):
         self.gamma = gamma
         self.returns = np.zeros((buffer_size, n), dtype=np.float32)
         self._episode_rows: list[deque[int]] = [deque(maxlen=buffer_size) for _ in range(n)]
+        self.target_ids = np.asarray(target_ids, dtype=np.int64)
+        self.slot_of = np.full(n_labels, -1, dtype=np.int64)
+        self.slot_of[self.target_ids] = np.arange(self.target_ids.size)
+        self.hindsight_fraction, self.future_fraction = float(hindsight_fraction), float(future_fraction)
+        self.hits = np.zeros((buffer_size, n), dtype=np.int64)
+        self.to_hit = np.full((buffer_size, n, self.target_ids.size), NOT_REACHED, dtype=np.uint16)
         self._frame_pos = np.zeros(n, dtype=np.int64)
         self._history = np.zeros((n, history), dtype=np.int32)
         self._episode_start = np.ones(n, dtype=bool)
@@ -172,8 +189,8 @@ class HIEMReplayBuffer(ReplayBuffer):
         """
         buffer_size = per_env_capacity(buffer_size, n_envs)
         frames = (2 * buffer_size + 2 * history) * n_envs * resolution * resolution * (n_labels + 1)
-        # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool
-        rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals)
+        # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool, int64 hits
+        rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals + 8)
         return int(frames + rows + n_envs * (4 * history + 8 + 1))  # + ring positions, history, episode starts
 
     def memory_bytes(self) -> int:
@@ -202,6 +219,7 @@ class HIEMReplayBuffer(ReplayBuffer):
         proxy_done: np.ndarray,
         valid: np.ndarray,
         next_valid: np.ndarray,
+        hits: np.ndarray | None = None,
     ) -> None:
         """Store one step of every env.
 
@@ -217,6 +235,8 @@ class HIEMReplayBuffer(ReplayBuffer):
         :param proxy_done: terminal for the proxy (sub-goal reached or lost, or episode end)
         :param valid: valid sub-goal mask in s, ``(n_envs, n_subgoals)``
         :param next_valid: valid sub-goal mask in s'
+        :param hits: ``(n_envs,)`` int64 bit masks of the ``target_ids`` that s' shows at their
+            success threshold (:func:`~hiem_sb3.common.hindsight.hit_masks`; None: none)
         """
         all_envs = np.arange(self.n_envs)
         starts = all_envs[self._episode_start]
@@ -241,6 +261,8 @@ class HIEMReplayBuffer(ReplayBuffer):
         self.valid[pos] = valid
         self.next_valid[pos] = next_valid
         self.returns[pos] = 0.0
+        self.hits[pos] = 0 if hits is None else np.asarray(hits, dtype=np.int64).reshape(self.n_envs)
+        self.to_hit[pos] = NOT_REACHED
         ended = np.asarray(done, dtype=bool).reshape(self.n_envs)
         for j in range(self.n_envs):
             self._episode_rows[j].append(pos)
@@ -258,6 +280,9 @@ class HIEMReplayBuffer(ReplayBuffer):
         """Fill in the discounted return-to-go of env ``env``'s finished episode (0 after its end)."""
         g = 0.0
         rows = self._episode_rows[env]
+        if self.target_ids.size and rows:
+            ordered = np.asarray(rows, dtype=np.int64)
+            self.to_hit[ordered, env] = steps_to_first_hit(self.hits[ordered, env], self.target_ids.size)
         while rows:
             pos = rows.pop()
             g = float(self.rewards[pos, env]) + self.gamma * g
@@ -311,7 +336,29 @@ class HIEMReplayBuffer(ReplayBuffer):
         }
         for name in _RAW_SCALARS:
             raw[name] = getattr(self, name)[batch_inds, envs]
+        if self.hindsight_fraction > 0:
+            self._relabel(raw, batch_inds, envs)
         return raw
+
+    def _relabel(self, raw: dict[str, np.ndarray], batch_inds: np.ndarray, envs: np.ndarray) -> None:
+        """Hindsight relabelling of the extrinsic target (:func:`~hiem_sb3.common.hindsight.relabel_targets`):
+        a relabelled row gets its new target's reward and termination at s' (its hit bit) and its
+        observed discounted return; sub-goals, options and validity do not depend on the target."""
+        own = self.slot_of[np.asarray(raw["targets"], dtype=np.int64)]
+        to_hit = self.to_hit[batch_inds, envs]  # (B, K)
+        rng = np.random.default_rng(np.random.randint(2**31))  # drawn from the seeded global generator
+        slots = relabel_targets(own, to_hit < NOT_REACHED, self.hindsight_fraction, self.future_fraction, rng)
+        moved = np.flatnonzero(slots != own)
+        if moved.size == 0:
+            return
+        s = slots[moved]
+        hit = ((self.hits[batch_inds[moved], envs[moved]] >> s) & 1).astype(np.float32)
+        steps = to_hit[moved, s].astype(np.float64)
+        raw["targets"][moved] = self.target_ids[s]
+        raw["rewards"][moved] = hit
+        raw["dones"][moved] = hit
+        raw["timeouts"][moved] = 0.0
+        raw["returns"][moved] = np.where(steps < NOT_REACHED, self.gamma**steps, 0.0)
 
     def samples_from_raw(self, raw: dict[str, np.ndarray]) -> HIEMReplayBufferSamples:
         """The tensor half of :meth:`sample`: a :class:`HIEMReplayBufferSamples` of :meth:`raw_sample`'s arrays.

@@ -1,5 +1,6 @@
 """HindsightDQN: the flat DQN baseline with n-step returns, hindsight relabelling and observed-return bounds."""
 
+from hiem_sb3.common.hindsight import hit_masks
 from hiem_sb3.dqn.buffers import (
     HindsightReplayBuffer,
     HindsightSamples,
@@ -7,7 +8,7 @@ from hiem_sb3.dqn.buffers import (
     relabel_targets,
     steps_to_first_hit,
 )
-from hiem_sb3.dqn.dqn import DQNState, HindsightDQN, hit_masks, td_targets
+from hiem_sb3.dqn.dqn import DQNState, HindsightDQN, td_targets
 from hiem_sb3.dqn.policies import CnnPolicy, HindsightDQNPolicy, MlpPolicy, MultiInputPolicy, QNetwork
 
 __all__ = [

@@ -14,6 +14,7 @@ from torch.nn import functional as F
 
 from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame
+from hiem_sb3.common.hindsight import hit_masks, scene_task
 from hiem_sb3.common.networks import check_object_search_space
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
@@ -26,18 +27,6 @@ class DQNState(NamedTuple):
 
     seg: np.ndarray  # (n, T, r, r, L) uint8 (channels last)
     depth: np.ndarray  # (n, T, r, r) uint8
-
-
-def hit_masks(shares: np.ndarray, target_ids: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Bit masks of the targets each frame shows at their success threshold (the env's success rule).
-
-    :param shares: ``(n, L)`` share of the image of every label
-    :param target_ids: ``(K,)`` the scene's target label ids (bit ``k`` is ``target_ids[k]``)
-    :param thresholds: ``(K,)`` their success thresholds
-    :return: ``(n,)`` int64
-    """
-    reached = np.asarray(shares)[:, target_ids] >= np.asarray(thresholds)[None]
-    return (reached.astype(np.int64) << np.arange(len(target_ids), dtype=np.int64)[None]).sum(axis=1)
 
 
 def td_targets(
@@ -226,6 +215,8 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
         self.loss = loss
         self.max_grad_norm = float(max_grad_norm)
         self.exploration_rate = exploration_initial_eps
+        self.target_ids: np.ndarray | None = None
+        self.thresholds: np.ndarray | None = None
         if _init_setup_model:
             self._setup_model()
 
@@ -243,22 +234,6 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
             f"HindsightDQN's replay buffer ({self.n_envs} envs, {res} x {res} maps)",
         )
 
-    def _task(self) -> tuple[np.ndarray, np.ndarray]:
-        """The scene's target label ids and their success thresholds, read from the env."""
-        env = self.env
-        assert env is not None
-        try:
-            targets = np.asarray(env.get_attr("targets")[0], dtype=np.int64)
-            thresholds = np.asarray(env.get_attr("label_thresholds")[0], dtype=np.float32)
-        except AttributeError:
-            targets, thresholds = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
-        if targets.size == 0 or thresholds.ndim != 1:
-            raise ValueError(
-                "HindsightDQN needs an env with target labels and success thresholds (ObjectSearch-v0's "
-                "`targets` and `label_thresholds`) to compute rewards for relabelled targets"
-            )
-        return targets, thresholds[targets]
-
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
@@ -271,13 +246,15 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
         from hiem_sb3.common.frames import max_depth_of
 
         self.max_depth = max_depth_of(self.observation_space)
-        self.target_ids, self.thresholds = self._task()
+        if self.target_ids is None or self.thresholds is None:  # load() brings them back with the model
+            self.target_ids, self.thresholds = scene_task(self.env, "HindsightDQN")
+        target_ids = self.target_ids
         if self.replay_buffer_class is None:
             self.replay_buffer_class = HindsightReplayBuffer
         buffer_kwargs: dict[str, Any] = {
             "resolution": self.resolution,
             "history": self.history,
-            "target_ids": tuple(int(t) for t in self.target_ids),
+            "target_ids": tuple(int(t) for t in target_ids),
             "gamma": self.gamma,
             "n_steps": self.n_steps,
             "hindsight_fraction": self.hindsight_fraction,
@@ -394,7 +371,7 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
             reward,
             dones,
             infos,
-            hits=hit_masks(shares, self.target_ids, self.thresholds),
+            hits=hit_masks(shares, self.target_ids, self.thresholds),  # type: ignore[arg-type]
         )
         self._last_obs = new_obs
         self._episode_starts = np.asarray(dones, dtype=bool).copy()
@@ -472,4 +449,4 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
         )
 
 
-__all__ = ["DQNState", "HindsightDQN", "hit_masks", "td_targets"]
+__all__ = ["DQNState", "HindsightDQN", "td_targets"]

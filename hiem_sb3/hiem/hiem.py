@@ -19,6 +19,7 @@ from hiem_envs.envs.object_search import auto_thresholds
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
 from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
 from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.hindsight import hit_masks, scene_task
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.common.subgoals import (
@@ -284,6 +285,11 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         discounted return observed after each transition (lower-bound Q-learning; sound for the
         env's non-negative rewards): a success's value reaches the whole episode at once instead
         of one step per target-network copy (False: the paper's targets)
+    :param hindsight_fraction: share of the replayed rows whose extrinsic target (the input and
+        reward of Q_h^e and Q_l^e) is relabelled to another target of the scene, with the reward,
+        termination and observed return the success rule gives it on the stored frames
+        (:mod:`hiem_sb3.common.hindsight`; 0: the paper's). Sub-goals and the proxy are untouched
+    :param future_fraction: share of the relabelled rows that take a target their episode reached
     :param termination_value: V(s') of the termination advantage: "greedy" (max over valid
         sub-goals, the paper's) or "behaviour" (the epsilon-greedy high level's expectation)
     :param intrinsic_threshold: sub-goal share of the image giving intrinsic reward, one for all
@@ -353,6 +359,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         termination_margin: float = 0.005,
         deliberation_cost: float = 0.0,
         return_lower_bound: bool = False,
+        hindsight_fraction: float = 0.0,
+        future_fraction: float = 0.5,
         termination_value: str = "greedy",
         intrinsic_threshold: float | np.ndarray | None = None,
         approach_share: float = 0.05,
@@ -397,6 +405,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             ("max_option_steps", max_option_steps, 1, None, {"integer": True}),
             ("termination_margin", termination_margin, 0, None, {}),
             ("deliberation_cost", deliberation_cost, 0, None, {}),
+            ("hindsight_fraction", hindsight_fraction, 0, 1, {}),
+            ("future_fraction", future_fraction, 0, 1, {}),
             ("approach_share", approach_share, 0, 1, {"low_open": True}),
             ("approach_fraction", approach_fraction, 0, 1, {"low_open": True}),
             ("max_grad_norm", max_grad_norm, 0, None, {"low_open": True}),
@@ -457,6 +467,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.termination_margin = termination_margin
         self.deliberation_cost = deliberation_cost
         self.return_lower_bound = return_lower_bound
+        self.hindsight_fraction, self.future_fraction = float(hindsight_fraction), float(future_fraction)
+        self.hindsight_targets: np.ndarray | None = None  # the scene's targets and thresholds, read at set-up
+        self.hindsight_thresholds: np.ndarray | None = None
         self.approach_share = approach_share
         self.approach_fraction = approach_fraction
         self.max_grad_norm = max_grad_norm
@@ -513,6 +526,15 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **kwargs
         )
         self.policy = self.policy.to(self.device)
+        if self.hindsight_fraction > 0:
+            if self.hindsight_targets is None:  # load() brings them back with the model
+                self.hindsight_targets, self.hindsight_thresholds = scene_task(self.env, "HIEM")
+            self.replay_buffer_kwargs = {
+                "target_ids": tuple(int(t) for t in self.hindsight_targets),
+                "hindsight_fraction": self.hindsight_fraction,
+                "future_fraction": self.future_fraction,
+                **self.replay_buffer_kwargs,
+            }
         self._setup_replay(self.policy.n_subgoals)
         if np.ndim(self.intrinsic_threshold) == 1 and len(self.intrinsic_threshold) != self.n_labels:  # type: ignore[arg-type]
             raise ValueError(
@@ -832,6 +854,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             proxy_done=reached | terminated | (lost if self.proxy_terminal == "reached_or_lost" else False),
             valid=cache["valid"],
             next_valid=self._valid_mask(visible_next, shares),
+            hits=self._hits(shares),
         )
         self._n_episodes += int(np.sum(dones))
         # options cut by the episode's end
@@ -840,6 +863,12 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             self._option_successes.append(bool(reached[j]))
         self._last_obs = new_obs
         self._episode_starts = np.asarray(dones, dtype=bool).copy()
+
+    def _hits(self, shares: np.ndarray) -> np.ndarray | None:
+        """The scene targets each next frame shows at their success threshold (for hindsight relabelling)."""
+        if self.hindsight_targets is None or self.hindsight_thresholds is None:
+            return None
+        return hit_masks(shares, self.hindsight_targets, self.hindsight_thresholds)
 
     def _on_step(self) -> None:
         """Update target networks, epsilon and alpha after each env step (as SB3's DQN)."""
