@@ -234,13 +234,11 @@ def plot_trajectories(results: Sequence[dict[str, Any]], settings: Settings, pat
         first = by_key[key]["episodes"][traj["episode"]]
         env.reset(options={"target": first["target"], "start_pose": tuple(traj["poses"][0])})
         poses = [tuple(p) for p in traj["poses"]]
-        panel = env.unwrapped.top_down_map(trajectory=poses, subgoals=traj["subgoals"])  # type: ignore[attr-defined]
-        caption = np.full((40, panel.shape[1], 3), 255, dtype=np.uint8)
-        outcome = "success" if traj["success"] else "failure"
-        label, shortest = by_key[key]["label"], first["min_steps"]
-        text = f"{label}: {first['target']}, {traj['steps']} steps, {outcome} (shortest {shortest})"
-        cv2.putText(caption, text, (10, 27), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
-        panels.append(np.concatenate([caption, panel], axis=0))
+        # the map's own title names the agent, target, steps, shortest path and outcome
+        panel = env.unwrapped.top_down_map(  # type: ignore[attr-defined]
+            trajectory=poses, subgoals=traj["subgoals"], agent=by_key[key]["label"]
+        )
+        panels.append(panel)
     env.close()
     height = max(p.shape[0] for p in panels)
     width = max(p.shape[1] for p in panels)
