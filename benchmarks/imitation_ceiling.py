@@ -35,6 +35,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.utils import set_random_seed
 
@@ -93,10 +94,22 @@ def evaluated(policy: Any, env: Any, episodes: list[Episode], seed: int) -> dict
         result = evaluate(policy, env, episodes=episodes, deterministic=deterministic, exploration_rate=epsilon)
         row = {k: result[k] for k in METRICS}
         if hasattr(policy, "stats"):
-            row.update(policy.stats())
+            row.update(policy.stats(), object_reached=object_reached(policy))
         row["seconds"] = time.perf_counter() - start
         out[name] = row
     return out
+
+
+def object_reached(policy: DecomposedPolicy) -> float:
+    """Share of the object options (not "random", which is never reached) that ended with their
+    sub-goal reached, within ``max_option_steps``.
+
+    :param policy: an evaluated DecomposedPolicy (options end in the order they were chosen)
+    """
+    ends = [
+        r for choice, r in zip(policy.choices, policy.option_reached, strict=False) if choice != policy.random_subgoal
+    ]
+    return float(np.mean(ends)) if ends else float("nan")
 
 
 def show(name: str, rows: dict[str, Any]) -> None:
@@ -104,7 +117,9 @@ def show(name: str, rows: dict[str, Any]) -> None:
     parts = []
     for protocol, r in rows.items():
         extra = (
-            f" options {r['option_length']:.1f} reached {r['intrinsic_success']:.2f}" if "option_length" in r else ""
+            f" options {r['option_length']:.1f} object options reached {r['object_reached']:.2f}"
+            if "option_length" in r
+            else ""
         )
         parts.append(f"{protocol}: SR {r['success_rate']:.2f} SPL {r['spl']:.3f}{extra}")
     print(f"{name:44s} " + " | ".join(parts), flush=True)
@@ -151,9 +166,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--states must be >= --iterations ({args.iterations}) for {bad}")
     th.set_num_threads(1)
 
-    # the reproduction's settings; small replay buffers, which imitation never fills
+    # the reproduction's settings, the paper's recipe (the DQN row: SB3 DQN on HIEM's trunk); small
+    # replay buffers, which imitation never fills
     settings = replace(
         LAPTOP,
+        recipe="paper",
         scene=args.scene,
         resolution=args.resolution,
         max_episode_steps=args.max_episode_steps,

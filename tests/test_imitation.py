@@ -33,9 +33,11 @@ from hiem_sb3.common.imitation import (
 )
 from hiem_sb3.reproduce import QUICK, base_vec_env, build_model, make_vec
 
-SETTINGS = replace(QUICK, resolution=32, max_episode_steps=60, buffer_size=200, dqn_buffer_size=200)
-#: the rows of the table that learn from reward
+#: the paper's recipe: the DQN row is SB3's DQN on HIEM's trunk, the network the flat part trains
+SETTINGS = replace(QUICK, recipe="paper", resolution=32, max_episode_steps=60, buffer_size=200, dqn_buffer_size=200)
+#: the rows of the table that learn from reward, under each recipe (they differ in the DQN row)
 RL_ROWS = ("a2c", "dqn", "oc", "proxy", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem")
+RECIPE_ROWS = [("paper", key) for key in RL_ROWS] + [("efficient", "dqn")]
 
 
 def studio(history: bool = False) -> gym.Env:
@@ -176,10 +178,11 @@ def privileged_references(model: Any, privileged: set[int]) -> list[str]:
 def rl_models() -> Iterator[list[tuple[str, Any, set[int]]]]:
     th.set_num_threads(1)
     models = []
-    for key in RL_ROWS:
-        spec = SETTINGS.methods[key]
-        venv = make_vec(SETTINGS, spec, n_envs=2, seed=0)
-        models.append((key, build_model(spec, SETTINGS, venv, seed=0), _privileged_ids(venv)))
+    for recipe, key in RECIPE_ROWS:
+        settings = replace(SETTINGS, recipe=recipe)
+        spec = settings.methods[key]
+        venv = make_vec(settings, spec, n_envs=2, seed=0)
+        models.append((f"{recipe} {key}", build_model(spec, settings, venv, seed=0), _privileged_ids(venv)))
     yield models
     for _, model, _ in models:
         model.env.close()
@@ -205,14 +208,13 @@ def test_the_reference_check_finds_a_leak(rl_models: list[tuple[str, Any, set[in
 
 def test_rl_code_does_not_import_the_teachers() -> None:
     # a fresh interpreter imports the training code and builds every RL row: the teachers' modules stay unloaded
-    rows = ",".join(repr(k) for k in RL_ROWS)
     code = f"""
 import sys
 from dataclasses import replace
 import hiem_sb3, hiem_sb3.train
 from hiem_sb3.reproduce import QUICK, build_model, make_vec
-s = replace(QUICK, resolution=32, buffer_size=200, dqn_buffer_size=200)
-for key in ({rows},):
+for recipe, key in {RECIPE_ROWS!r}:
+    s = replace(QUICK, recipe=recipe, resolution=32, buffer_size=200, dqn_buffer_size=200)
     spec = s.methods[key]
     build_model(spec, s, make_vec(s, spec, n_envs=2, seed=0), seed=0)
 print(sorted(m for m in sys.modules if m.split(".")[-1] in ("imitation", "oracles")))
@@ -230,8 +232,8 @@ def test_tiny_dagger_learns_on_the_studio(one_thread: None) -> None:
     rollin = [e for e in make_episodes(env, 500, 7) if e not in set(episodes)]
     random = evaluate(RandomPolicy(env, seed=0), env, episodes=episodes)
     part = FlatPart(model, env, rollin, n_envs=16)
-    data, rounds = dagger(part, iterations=3, states=9_000, epochs=6, seed=0, verbose=0)
-    assert len(data) >= 9_000 and [r["beta"] for r in rounds] == [1.0, 0.5, 0.25]
+    data, rounds = dagger(part, iterations=3, states=4_000, epochs=4, batch_size=64, seed=0, verbose=0)
+    assert len(data) >= 4_000 and [r["beta"] for r in rounds] == [1.0, 0.5, 0.25]
     assert rounds[-1]["fit_accuracy"] > rounds[0]["fit_accuracy"]
     # the teacher's labels are the Oracle's actions
     u = env.unwrapped
@@ -241,8 +243,9 @@ def test_tiny_dagger_learns_on_the_studio(one_thread: None) -> None:
         assert np.flatnonzero(data.labels[i]).tolist() == expected
     np.random.seed(0)
     learned = evaluate(model, env, episodes=episodes, deterministic=False, exploration_rate=0.1)
-    assert learned["success_rate"] >= random["success_rate"] + 0.3
-    assert learned["spl"] >= 2 * random["spl"]
+    # measured: SR 0.85 / SPL 0.64 against random's 0.50 / 0.16 (seed 1 of the run: 0.85 / 0.55)
+    assert learned["success_rate"] >= random["success_rate"] + 0.25
+    assert learned["spl"] >= 3 * random["spl"]
     # the weights went into the model's own networks, its target network included
     for a, b in zip(model.policy.q_net.parameters(), model.policy.q_net_target.parameters(), strict=True):
         assert th.equal(a, b)

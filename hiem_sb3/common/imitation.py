@@ -627,15 +627,8 @@ class DAggerHierarchy(DecomposedPolicy):
             down &= after == after.min()
         return down
 
-    def _low_action(
-        self,
-        pose: int,
-        target: int,
-        seg: th.Tensor | None,
-        depth: th.Tensor | None,
-        target_t: th.Tensor | None,
-        epsilon: float,
-    ) -> int:
+    def _low_action(self, pose: int, target: int, *inputs: Any) -> int:
+        # inputs: the learned low level's tensors and epsilon, passed on to DecomposedPolicy
         k = self.subgoal
         if self.part != "high":
             # the running sub-goal, and with label_all_valid every other one the high level could pick here
@@ -648,7 +641,7 @@ class DAggerHierarchy(DecomposedPolicy):
                 label = self.low_teacher(pose, k, target)
                 if label.any():
                     return int(self.mix_rng.choice(np.flatnonzero(label)))
-        return super()._low_action(pose, target, seg, depth, target_t, epsilon)
+        return super()._low_action(pose, target, *inputs)
 
 
 class HierarchyPart(ImitationPart):
@@ -673,7 +666,7 @@ class HierarchyPart(ImitationPart):
         part: str,
         episodes: Sequence[Episode],
         epsilon: float = 0.1,
-        chunk: int = 10,
+        chunk: int = 5,
         seed: int = 0,
         **kwargs: Any,
     ) -> None:
