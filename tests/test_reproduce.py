@@ -408,6 +408,12 @@ def test_the_recipe_picks_the_dqn_rows_algorithm_and_is_part_of_the_settings(tmp
         model = build_model(spec, settings, venv, 0)
         assert type(model) is cls
         venv.close()
+        hiem_spec = QUICK.methods["hiem"]
+        venv = make_vec(settings, hiem_spec, 2, 0)
+        hiem = build_model(hiem_spec, settings, venv, 0)
+        efficient = recipe == "efficient"
+        assert (hiem.hindsight_fraction > 0, hiem.return_lower_bound) == (efficient, efficient)
+        venv.close()
     # a folder of one recipe refuses a run of the other, naming the setting; folders from before
     # recipes existed were the paper's
     paper = _clean(asdict(replace(QUICK, recipe="paper")))

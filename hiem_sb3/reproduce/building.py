@@ -286,5 +286,5 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
         exploration_decay_episodes=s.decay_episodes,
         policy_kwargs=policy_kwargs,
         **off_policy,
-        **spec.kwargs,
+        **{**recipe.hiem_kwargs, **spec.kwargs},
     )

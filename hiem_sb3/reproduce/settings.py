@@ -54,6 +54,7 @@ class Recipe:
     :param dqn_replay_ratio: the DQN row's sampled transitions per env frame (None: ``Settings.replay_ratio``)
     :param dqn_kwargs: the DQN row's extra constructor arguments
     :param dqn_buffer_size: the DQN row's replay capacity in transitions (None: ``Settings.dqn_buffer_size``)
+    :param hiem_kwargs: extra constructor arguments of every HIEM-class run (proxy stage, h-DQN, the HIEM rows)
     """
 
     name: str
@@ -61,15 +62,23 @@ class Recipe:
     dqn_replay_ratio: float | None = None
     dqn_kwargs: dict[str, Any] = field(default_factory=dict)
     dqn_buffer_size: int | None = None
+    hiem_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
 #: The recipes (``hiem-reproduce --recipe``). "efficient" is HindsightDQN's defaults (n-step returns,
 #: hindsight relabelling over the scene's targets, observed-return lower bounds, gamma 0.95, Adam) at
 #: replay ratio 4, the ladder's best rung (``benchmarks/dqn_ladder.py``, README "A recipe under which RL
-#: learns"). The HIEM-class rows learn by the paper's rules under both recipes.
+#: learns"); the HIEM-class runs add hindsight relabelling of the extrinsic target and observed-return
+#: lower bounds to the paper's rules.
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe("paper"),
-    "efficient": Recipe("efficient", dqn="hindsight", dqn_replay_ratio=4.0, dqn_buffer_size=200_000),
+    "efficient": Recipe(
+        "efficient",
+        dqn="hindsight",
+        dqn_replay_ratio=4.0,
+        dqn_buffer_size=200_000,
+        hiem_kwargs={"return_lower_bound": True, "hindsight_fraction": 0.5},
+    ),
 }
 #: the default recipe (``hiem-reproduce`` without ``--recipe``)
 DEFAULT_RECIPE = "efficient"
