@@ -85,7 +85,7 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
     :param learning_starts: env steps of uniform random actions before the first update
     :param batch_size: minibatch size
     :param tau: soft update coefficient of the target network (1 = hard copy)
-    :param gamma: discount factor
+    :param gamma: discount factor (0.95: the action gaps of 0.99 with one sparse reward are ~1% of the values)
     :param train_freq: update every ``train_freq`` steps (of all envs at once)
     :param gradient_steps: gradient steps per update
     :param target_update_interval: env steps (all envs together) between target-network copies
@@ -132,7 +132,7 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
         learning_starts: int = 5_000,
         batch_size: int = 64,
         tau: float = 1.0,
-        gamma: float = 0.99,
+        gamma: float = 0.95,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 4,
         target_update_interval: int = 10_000,
