@@ -132,7 +132,7 @@ def test_door_frame_subgoals() -> None:
     assert LABELS[DOOR_FRAME_LABEL_ID] == "door_frame"
     thresholds = np.full(N_LABELS, 0.05, dtype=np.float32)
     ids, out = door_frame_subgoals(thresholds, door_threshold=0.3)
-    assert ids[0] == DOOR_FRAME_LABEL_ID and set(ids[1:]) == set(default_subgoal_label_ids(N_LABELS))
+    assert ids == default_subgoal_label_ids(N_LABELS)  # the default space: door frames first, then the objects
     assert out[DOOR_FRAME_LABEL_ID] == pytest.approx(0.3) and thresholds[DOOR_FRAME_LABEL_ID] == pytest.approx(0.05)
     assert np.all(np.delete(out, DOOR_FRAME_LABEL_ID) == 0.05)
     with pytest.raises(ValueError, match="door_threshold"):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hiem_sb3.common.subgoals import (
+    DOOR_FRAME_LABEL_ID,
     default_subgoal_label_ids,
     downsample_depth,
     downsample_segmentation,
@@ -31,10 +32,13 @@ def synthetic_segmentation() -> np.ndarray:
     return seg
 
 
-def test_subgoal_space_excludes_structure() -> None:
-    assert all(label >= 5 for label in SUBGOALS)
-    assert len(SUBGOALS) == N_LABELS - 5
-    assert LOOKUP[SOFA] == SUBGOALS.index(SOFA) and LOOKUP[1] == -1
+def test_subgoal_space_excludes_walls_floors_ceilings() -> None:
+    # the default space: the door frames first, then every object; the authors': the objects only
+    assert SUBGOALS[0] == DOOR_FRAME_LABEL_ID and all(label >= 5 for label in SUBGOALS[1:])
+    assert len(SUBGOALS) == N_LABELS - 4
+    assert LOOKUP[SOFA] == SUBGOALS.index(SOFA) and LOOKUP[1] == -1 and LOOKUP[DOOR_FRAME_LABEL_ID] == 0
+    objects = default_subgoal_label_ids(N_LABELS, door_frames=False)
+    assert objects == SUBGOALS[1:] and all(label >= 5 for label in objects)
 
 
 def test_label_shares() -> None:

@@ -15,14 +15,19 @@ A hierarchy here is a high level over HIEM's sub-goals (approach object X, or th
   sub-goal is strictly better than the running one.
 - **oracle low** (:meth:`SubgoalMaps.action`): walks a shortest BFS path to the sub-goal's
   *reached* poses (share of the image >= the intrinsic threshold), breaking ties towards the
-  target; "random" acts uniformly at random, as in HIEM.
+  target; by default (``low_keeps_view``) among those paths one that keeps the sub-goal in view
+  often enough for the option to stay valid (:meth:`SubgoalMaps.view_table`), as a learned low
+  level that sees the object only in its last 4 frames must; "random" acts uniformly at random,
+  as in HIEM.
 - **learned high**: HIEM's Q_h^e over the valid sub-goals (epsilon-greedy) and, if the model
   uses it, its termination head.
 - **learned low**: HIEM's proxy Q_l^i (``low="proxy"``) or extrinsic Q_l^e (``low="extrinsic"``).
 
 Option ends are HIEM's: reached, no longer valid (not visible in the last 4 frames, the
-authors'; or ``option_end="lost"``: not in the current frame), ``max_option_steps``, or the
-high level's termination. Valid sub-goals are those visible in the last 4 frames, plus "random".
+authors'; or ``option_end="lost"``: not in the current frame; ``option_patience`` widens the
+authors' window for a what-if), ``max_option_steps``, for "random" a sub-goal coming into view
+(``random_option_end="new_sight"``, HIEM's default), or the high level's termination. Valid
+sub-goals are those visible in the last 4 frames, plus "random".
 
 :class:`DecomposedPolicy` has SB3's ``predict``, so :func:`hiem_sb3.evaluate` runs it on the
 fixed episodes; ``benchmarks/oracle_decomposition.py`` prints the decomposition table.
@@ -37,7 +42,14 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids, label_shares
+from hiem_sb3.common.subgoals import (
+    HISTORY_LENGTH,
+    RANDOM_OPTION_ENDS,
+    appeared_subgoals,
+    default_intrinsic_thresholds,
+    default_subgoal_label_ids,
+    label_shares,
+)
 
 HIGH_LEVELS = ("oracle", "learned")
 LOW_LEVELS = ("oracle", "proxy", "extrinsic")
@@ -87,6 +99,7 @@ class SubgoalMaps:
         self.distances = np.stack([self._bfs(mask) for mask in self.reached])  # (K, n_poses), -1: none
         self._next = self.grid.next_pose  # (n_poses, 6)
         self._tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._view_tables: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def _bfs(self, mask: np.ndarray) -> np.ndarray:
         if not mask.any():
@@ -127,6 +140,51 @@ class SubgoalMaps:
             arrival[poses] = arrival[nbr[np.arange(poses.size), best]]
         self._tables[key] = (arrival, action)
         return arrival, action
+
+    def view_table(
+        self, k: int, target: int, window: int = HISTORY_LENGTH
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The oracle low that keeps sub-goal ``k`` in view: arrival, first action and feasibility per pose and run.
+
+        A *run* is the number of frames, the current one included, that the sub-goal has been out
+        of view (0: in view now); at ``window`` frames the option ends as no longer valid. Among the
+        shortest paths to the reached poses, those along which the run stays below ``window``; of
+        them the one arriving closest to the target. Where none is left the plain shortest path
+        (:meth:`_table`) is taken and ``feasible`` is False.
+
+        :param k: object sub-goal index
+        :param target: the target's label id
+        :param window: frames out of view that end the option (4: the authors' validity)
+        :return: ``arrival``, ``action`` and ``feasible``, each ``(n_poses, window)``, indexed by pose and run
+        """
+        key = (k, int(target), window)
+        if key in self._view_tables:
+            return self._view_tables[key]
+        dist = self.distances[k]
+        seen = self.visible()[k]
+        d_target = self.target_distances(target)
+        plain_arrival, plain_action = self._table(k, target)
+        arrival = np.repeat(np.where(dist == 0, np.arange(self.grid.n_poses), -1)[:, None], window, axis=1)
+        action = np.repeat(plain_action[:, None], window, axis=1)
+        feasible = np.repeat((dist == 0)[:, None], window, axis=1)
+        for level in range(1, int(dist.max()) + 1):
+            poses = np.flatnonzero(dist == level)
+            if not poses.size:
+                continue
+            nbr = self._next[poses]  # (m, 6)
+            down = dist[nbr] == level - 1
+            for run in range(window):
+                after = np.where(seen[nbr], 0, run + 1)  # the run once the step is taken
+                clipped = np.minimum(after, window - 1)
+                ok = down & (after < window) & feasible[nbr, clipped]
+                ends = arrival[nbr, clipped]
+                best = np.argmin(np.where(ok, d_target[np.maximum(ends, 0)], _FAR), axis=1)
+                found = ok.any(axis=1)
+                feasible[poses, run] = found
+                action[poses, run] = np.where(found, best, plain_action[poses])
+                arrival[poses, run] = np.where(found, ends[np.arange(poses.size), best], plain_arrival[poses])
+        self._view_tables[key] = (arrival, action, feasible)
+        return arrival, action, feasible
 
     def visible(self) -> np.ndarray:
         """Per object sub-goal and pose, whether the label is in that pose's frame ``(K, n_poses)``."""
@@ -199,17 +257,25 @@ class SubgoalMaps:
             cost[k] = int(self.distances[k, pose]) + after[k]
         return cost, after
 
-    def action(self, pose: int, k: int, target: int) -> int | None:
+    def action(
+        self, pose: int, k: int, target: int, unseen: int | None = None, window: int = HISTORY_LENGTH
+    ) -> int | None:
         """The oracle low's action towards sub-goal ``k``; None where it is reached or unreachable.
 
         :param pose: the current pose index
         :param k: object sub-goal index
         :param target: the target's label id (ties between shortest paths go towards it)
+        :param unseen: frames the sub-goal has been out of view, the current one included: keep it
+            in view (:meth:`view_table`); None: any shortest path
+        :param window: frames out of view that end the option (with ``unseen``)
         """
         if self.distances[k, pose] <= 0:
             return None
-        _, action = self._table(k, target)
-        return int(action[pose])
+        if unseen is None:
+            _, action = self._table(k, target)
+            return int(action[pose])
+        _, actions, _ = self.view_table(k, target, window)
+        return int(actions[pose, min(int(unseen), window - 1)])
 
 
 class DecomposedPolicy:
@@ -224,14 +290,23 @@ class DecomposedPolicy:
     :param low: "oracle", "proxy" or "extrinsic" (the last two need ``model``)
     :param model: a trained :class:`hiem_sb3.HIEM` supplying the learned parts, its sub-goal space
         and its intrinsic thresholds
-    :param subgoal_label_ids: object sub-goals (default: the model's, else the catalogue's)
+    :param subgoal_label_ids: object sub-goals (default: the model's, else HIEM's default space,
+        :func:`~hiem_sb3.common.subgoals.default_subgoal_label_ids`)
     :param intrinsic_threshold: "reached" threshold, one or one per label (default: the model's,
-        else the env's per-label success thresholds)
+        else HIEM's default, :func:`~hiem_sb3.common.subgoals.default_intrinsic_thresholds`)
     :param reached_masks: label id -> privileged reached-pose mask overriding the share rule (what-if
         measurements of sub-goal definitions; oracle parts only)
     :param max_option_steps: atomic actions after which an option ends (25)
     :param option_end: "invalid" (not visible in the last 4 frames, the authors') or "lost" (not
         in the current frame)
+    :param option_patience: with ``option_end="invalid"``, frames in a row a running object
+        sub-goal may be out of view before its option ends (4, the history: the authors'; more is a
+        what-if that a learned low level, which sees 4 frames, could not use)
+    :param random_option_end: "new_sight" (the "random" option also ends when a sub-goal comes into
+        view, HIEM's default) or "steps" (after ``max_option_steps`` only, the authors'); default:
+        the model's, else "new_sight"
+    :param low_keeps_view: the oracle low prefers the shortest paths that keep its sub-goal in
+        view until it arrives (:meth:`SubgoalMaps.view_table`; False: any shortest path)
     :param oracle_switch: the oracle high also terminates options, switching to a strictly better
         valid sub-goal at any step (False: it decides only when an option ends by itself)
     :param exclude_reached: sub-goals already reached in the current frame are not valid choices
@@ -255,6 +330,9 @@ class DecomposedPolicy:
         reached_masks: dict[int, np.ndarray] | None = None,
         max_option_steps: int = 25,
         option_end: str = "invalid",
+        option_patience: int = HISTORY_LENGTH,
+        random_option_end: str | None = None,
+        low_keeps_view: bool = True,
         oracle_switch: bool = True,
         exclude_reached: bool = False,
         oracle_plan: bool = False,
@@ -267,6 +345,16 @@ class DecomposedPolicy:
             raise ValueError(f"unknown low level {low!r}; valid choices: {', '.join(LOW_LEVELS)}")
         if option_end not in OPTION_ENDS:
             raise ValueError(f"unknown option_end {option_end!r}; valid choices: {', '.join(OPTION_ENDS)}")
+        if random_option_end is None:
+            random_option_end = getattr(model, "random_option_end", "steps") if model is not None else "new_sight"
+        if random_option_end not in RANDOM_OPTION_ENDS:
+            raise ValueError(
+                f"unknown random_option_end {random_option_end!r}; valid choices: {', '.join(RANDOM_OPTION_ENDS)}"
+            )
+        if isinstance(option_patience, bool) or not isinstance(option_patience, int) or option_patience < 1:
+            raise ValueError(f"option_patience must be an int >= 1, got {option_patience!r}")
+        if option_end == "lost" and option_patience != HISTORY_LENGTH:
+            raise ValueError("option_patience applies to option_end='invalid' only (a 'lost' option ends at 1 frame)")
         if model is None and (high == "learned" or low != "oracle"):
             raise ValueError(f"high={high!r}, low={low!r} needs a trained HIEM as `model`")
         if isinstance(max_option_steps, bool) or not isinstance(max_option_steps, int) or max_option_steps < 1:
@@ -284,7 +372,9 @@ class DecomposedPolicy:
         self.subgoal_label_ids = tuple(int(i) for i in subgoal_label_ids)
         if intrinsic_threshold is None:
             intrinsic_threshold = (
-                model.intrinsic_threshold if model is not None else np.asarray(env.unwrapped.label_thresholds)  # type: ignore[attr-defined]
+                model.intrinsic_threshold
+                if model is not None
+                else default_intrinsic_thresholds(env.unwrapped.label_best_shares)  # type: ignore[attr-defined]
             )
         self.intrinsic_threshold = intrinsic_threshold
         self.maps = SubgoalMaps(env, self.subgoal_label_ids, intrinsic_threshold, reached_masks)
@@ -292,6 +382,10 @@ class DecomposedPolicy:
         self.random_subgoal = len(self.subgoal_label_ids)
         self.max_option_steps = max_option_steps
         self.option_end = option_end
+        self.option_patience = option_patience
+        self.random_option_end = random_option_end
+        self.low_keeps_view = low_keeps_view
+        self._window = 1 if option_end == "lost" else option_patience  # frames out of view ending an option
         self.oracle_switch = oracle_switch
         self.exclude_reached = exclude_reached
         self.oracle_plan = oracle_plan
@@ -306,16 +400,19 @@ class DecomposedPolicy:
         """Forget the option and choice statistics."""
         self.option_lengths: list[int] = []
         self.option_reached: list[bool] = []
+        self.option_lost: list[bool] = []  # per object option: ended as no longer valid
         self.choices: list[int] = []
 
     def stats(self) -> dict[str, float]:
-        """Mean option length, intrinsic success rate (options ending reached) and share of "random" choices."""
+        """Mean option length, intrinsic success rate (options ending reached), share of "random"
+        choices and share of object options ended as no longer valid ("lost")."""
         n = len(self.choices)
         return {
             "n_choices": float(n),
             "random_share": float(np.mean(np.asarray(self.choices) == self.random_subgoal)) if n else float("nan"),
             "option_length": float(np.mean(self.option_lengths)) if self.option_lengths else float("nan"),
             "intrinsic_success": float(np.mean(self.option_reached)) if self.option_reached else float("nan"),
+            "lost_share": float(np.mean(self.option_lost)) if self.option_lost else float("nan"),
         }
 
     # ------------------------------------------------------------------ hierarchy
@@ -323,12 +420,15 @@ class DecomposedPolicy:
         self.subgoal = -1
         self.option_steps = 0
         self.visible = np.zeros((HISTORY_LENGTH, self.n_labels), dtype=bool)
+        self.unseen = np.full(self.n_labels, _FAR, dtype=np.int64)  # frames out of view, the current one included
         self.hstate: Any = None
 
-    def _end_option(self, reached: bool) -> None:
+    def _end_option(self, reached: bool, lost: bool = False) -> None:
         if self.subgoal >= 0:
             self.option_lengths.append(self.option_steps)
             self.option_reached.append(reached)
+            if self.subgoal != self.random_subgoal:
+                self.option_lost.append(lost)
         self.subgoal = -1
 
     def _valid(self, shares: np.ndarray) -> np.ndarray:
@@ -393,6 +493,7 @@ class DecomposedPolicy:
             self.visible[:] = visible
         else:
             self.visible = np.concatenate([self.visible[1:], visible[None]])
+        self.unseen = np.where(visible, 0, self.unseen + 1)
         seg = depth = target_t = None
         if self.model is not None:
             frame, _ = self.model._frame(obs)
@@ -409,18 +510,18 @@ class DecomposedPolicy:
         self._last_valid = valid
         epsilon = 0.0 if deterministic else self.exploration_rate
 
-        # forced ends: reached, no longer valid / lost, too long
+        # forced ends: reached, no longer valid / lost, too long, something new in view for "random"
         if self.subgoal >= 0:
             k = self.subgoal
             if k != self.random_subgoal and shares[self._ids[k]] >= self.thresholds[self._ids[k]]:
                 self._end_option(True)
-            elif k != self.random_subgoal and (
-                not np.asarray(self.visible.any(axis=0))[self._ids[k]]
-                if self.option_end == "invalid"
-                else not visible[self._ids[k]]
+            elif k != self.random_subgoal and self.unseen[self._ids[k]] >= self._window:
+                self._end_option(False, lost=True)
+            elif self.option_steps >= self.max_option_steps or (
+                k == self.random_subgoal
+                and self.random_option_end == "new_sight"
+                and appeared_subgoals(self.visible[None], self.subgoal_label_ids)[0]
             ):
-                self._end_option(False)
-            elif self.option_steps >= self.max_option_steps:
                 self._end_option(False)
 
         # the high level: termination of a running option, then a choice
@@ -442,8 +543,9 @@ class DecomposedPolicy:
             choice, cost = self._oracle_choice(valid, pose, target)
             if self.subgoal >= 0 and self.oracle_switch and choice != self.subgoal:
                 running = self.subgoal
+                # (a running object option is still valid here: the forced ends came first)
                 better = choice != self.random_subgoal and (
-                    running == self.random_subgoal or cost[choice] < cost[running] or not valid[running]
+                    running == self.random_subgoal or cost[choice] < cost[running]
                 )
                 if better:
                     self._end_option(False)
@@ -474,7 +576,8 @@ class DecomposedPolicy:
         if k == self.random_subgoal:
             return int(self.rng.integers(n_actions))
         if self.low == "oracle":
-            action = self.maps.action(pose, k, target)
+            unseen = int(self.unseen[self._ids[k]]) if self.low_keeps_view else None
+            action = self.maps.action(pose, k, target, unseen=unseen, window=self._window)
             return int(self.rng.integers(n_actions)) if action is None else action
         if self.rng.random() < epsilon:
             return int(self.rng.integers(n_actions))

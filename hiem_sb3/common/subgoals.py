@@ -6,6 +6,10 @@ Everything here is computed from the ``segmentation`` (and ``depth``) observatio
 Sub-goal indices: ``0 .. len(subgoal_label_ids) - 1`` mean "approach the object with label
 ``subgoal_label_ids[k]``"; the last index ``len(subgoal_label_ids)`` is the backup "random"
 sub-goal, which is always valid and acts uniformly at random.
+
+The default sub-goal space (issue 18) is the catalogue's objects plus the door frames, a door
+frame counting as reached only in or right at its doorway (:data:`DOOR_FRAME_THRESHOLD`); with
+``door_frames=False`` it is the authors' (objects only).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hiem_envs.cache import label_areas
+from hiem_envs.envs.object_search import AUTO_THRESHOLD_FRACTION, DEFAULT_SUCCESS_THRESHOLD, auto_thresholds
 from hiem_envs.pooling import mean_depth_maps, share_maps
 from hiem_envs.pooling import quantize_depth as quantize_depth  # re-exported: HIEM's frame code imports them here
 from hiem_envs.pooling import quantize_shares as quantize_shares
@@ -23,28 +28,62 @@ from hiem_envs.pooling import quantize_shares as quantize_shares
 HISTORY_LENGTH = 4
 #: Structural label ids of the catalogue (nothing, wall, floor, ceiling, door frame).
 N_STRUCTURAL_LABELS = 5
-
-
-def default_subgoal_label_ids(n_labels: int) -> tuple[int, ...]:
-    """The label ids that may be sub-goals: ``hiem_envs``' catalogue if importable.
-
-    :param n_labels: number of labels of the segmentation observation
-    :return: sorted label ids (structural labels excluded)
-    """
-    try:
-        from hiem_envs.scenes.catalogue import N_LABELS, SUBGOAL_LABEL_IDS
-    except ImportError:  # pragma: no cover - hiem_envs ships with hiem_sb3
-        return tuple(range(N_STRUCTURAL_LABELS, n_labels))
-    if N_LABELS == n_labels:
-        return tuple(SUBGOAL_LABEL_IDS)
-    return tuple(range(N_STRUCTURAL_LABELS, n_labels))
-
-
-#: Label id of the door frames: structural, so a sub-goal only where asked (:func:`door_frame_subgoals`).
+#: Label id of the door frames: structural, yet a sub-goal by default (leaving a room is one).
 DOOR_FRAME_LABEL_ID = 4
 #: Share of the image at which a door frame counts as reached: met only in or right at a doorway
 #: (in the doorway a post fills the view), where the env's 0.05 is met a metre in front of it.
 DOOR_FRAME_THRESHOLD = 0.25
+#: How the "random" option ends by itself: "new_sight" (as soon as a sub-goal comes into view,
+#: the default) or "steps" (after ``max_option_steps`` atomic actions only, the authors')
+RANDOM_OPTION_ENDS = ("new_sight", "steps")
+
+
+def default_subgoal_label_ids(n_labels: int, door_frames: bool = True) -> tuple[int, ...]:
+    """HIEM's default sub-goal space: the door frames and ``hiem_envs``' catalogue objects.
+
+    :param n_labels: number of labels of the segmentation observation
+    :param door_frames: the door frame label comes first (False: the objects only, the authors' space)
+    :return: label ids (walls, floors, ceilings and "nothing" excluded)
+    """
+    try:
+        from hiem_envs.scenes.catalogue import N_LABELS, SUBGOAL_LABEL_IDS
+    except ImportError:  # pragma: no cover - hiem_envs ships with hiem_sb3
+        objects = tuple(range(N_STRUCTURAL_LABELS, n_labels))
+    else:
+        objects = tuple(SUBGOAL_LABEL_IDS) if N_LABELS == n_labels else tuple(range(N_STRUCTURAL_LABELS, n_labels))
+    if door_frames and n_labels > DOOR_FRAME_LABEL_ID:
+        return (DOOR_FRAME_LABEL_ID, *(i for i in objects if i != DOOR_FRAME_LABEL_ID))
+    return objects
+
+
+def default_intrinsic_thresholds(
+    best_shares: np.ndarray,
+    cap: float = DEFAULT_SUCCESS_THRESHOLD,
+    fraction: float = AUTO_THRESHOLD_FRACTION,
+    door_threshold: float = DOOR_FRAME_THRESHOLD,
+) -> np.ndarray:
+    """HIEM's default "reached" share per label: the env's rule for objects, ``door_threshold`` for door frames.
+
+    Objects: ``min(cap, fraction x best share)`` (:func:`hiem_envs.envs.object_search.auto_thresholds`).
+    Door frames: ``min(door_threshold, fraction x best share)``, so that a door frame is reached in
+    or at its doorway and not, as at 0.05, a metre in front of it.
+
+    :param best_shares: the largest image share each label reaches in the scene ``(n_labels,)``
+        (the env's ``label_best_shares``)
+    :param cap: the largest object threshold
+    :param fraction: share of each label's best share
+    :param door_threshold: the largest door frame threshold
+    :return: float32 ``(n_labels,)``
+    """
+    best = np.asarray(best_shares, dtype=np.float32)
+    if best.ndim != 1 or best.shape[0] <= DOOR_FRAME_LABEL_ID:
+        raise ValueError(f"best_shares must be one share per label id, got shape {best.shape}")
+    if not 0.0 < door_threshold <= 1.0:
+        raise ValueError(f"door_threshold must be a share in (0, 1], got {door_threshold}")
+    out = auto_thresholds(best, cap, fraction)
+    door = best[DOOR_FRAME_LABEL_ID]
+    out[DOOR_FRAME_LABEL_ID] = min(door_threshold, fraction * door) if door > 0 else door_threshold
+    return out
 
 
 def door_frame_subgoals(
@@ -52,11 +91,10 @@ def door_frame_subgoals(
     subgoal_label_ids: Sequence[int] | None = None,
     door_threshold: float = DOOR_FRAME_THRESHOLD,
 ) -> tuple[tuple[int, ...], np.ndarray]:
-    """A sub-goal space with door frames added: leaving a room becomes a sub-goal (issue 11).
+    """A sub-goal space with door frames added to given thresholds: leaving a room becomes a sub-goal (issue 11).
 
-    The decomposed oracles (``benchmarks/oracle_decomposition.py``) measured it on the apartment's
-    100 fixed episodes: the planning, switching oracle high over the oracle low scores SR / SPL
-    0.99 / 0.54 with the objects alone and 1.00 / 0.66 with door frames reached at a share of 0.25. Use it as
+    The default space (:func:`default_subgoal_label_ids`, :func:`default_intrinsic_thresholds`)
+    has the door frames since issue 18; this adds them to any thresholds and object set. Use it as
     ``HIEM(..., policy_kwargs={"subgoal_label_ids": ids}, intrinsic_threshold=thresholds)``.
 
     :param thresholds: per-label intrinsic thresholds ``(n_labels,)``, e.g. the env's
@@ -70,7 +108,11 @@ def door_frame_subgoals(
         raise ValueError(f"thresholds must be one share per label id, got shape {per_label.shape}")
     if not 0.0 < door_threshold <= 1.0:
         raise ValueError(f"door_threshold must be a share in (0, 1], got {door_threshold}")
-    ids = tuple(default_subgoal_label_ids(per_label.shape[0]) if subgoal_label_ids is None else subgoal_label_ids)
+    ids = tuple(
+        default_subgoal_label_ids(per_label.shape[0], door_frames=False)
+        if subgoal_label_ids is None
+        else subgoal_label_ids
+    )
     out = per_label.copy()
     out[DOOR_FRAME_LABEL_ID] = door_threshold
     return (DOOR_FRAME_LABEL_ID, *(int(i) for i in ids if i != DOOR_FRAME_LABEL_ID)), out
@@ -146,6 +188,20 @@ def valid_subgoal_mask(visible_history: np.ndarray, subgoal_label_ids: Sequence[
     mask = np.ones((vis.shape[0], len(subgoal_label_ids) + 1), dtype=bool)
     mask[:, :-1] = vis[:, np.asarray(subgoal_label_ids, dtype=np.int64)]
     return mask
+
+
+def appeared_subgoals(visible_history: np.ndarray, subgoal_label_ids: Sequence[int]) -> np.ndarray:
+    """Whether some sub-goal label is in the last frame of the history and in none of the earlier ones.
+
+    Ends the "random" option under ``random_option_end="new_sight"``: something new to approach
+    has come into view. An episode's first frame fills the history, so nothing "appears" there.
+
+    :param visible_history: bool ``(B, T, n_labels)``, the last frame last
+    :param subgoal_label_ids: label id of each object sub-goal
+    :return: bool ``(B,)``
+    """
+    vis = np.asarray(visible_history, dtype=bool)[:, :, np.asarray(subgoal_label_ids, dtype=np.int64)]
+    return np.asarray((vis[:, -1] & ~vis[:, :-1].any(axis=1)).any(axis=1))
 
 
 def subgoal_shares(shares: np.ndarray, subgoals: np.ndarray, subgoal_label_ids: Sequence[int]) -> np.ndarray:

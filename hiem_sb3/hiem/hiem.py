@@ -15,7 +15,6 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule, get_device, polyak_update
 from torch.nn import functional as F
 
-from hiem_envs.envs.object_search import auto_thresholds
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
 from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
 from hiem_sb3.common.frames import push_frame
@@ -24,6 +23,9 @@ from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_ran
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
+    RANDOM_OPTION_ENDS,
+    appeared_subgoals,
+    default_intrinsic_thresholds,
     intrinsic_reward,
     subgoal_shares,
     subgoal_thresholds,
@@ -205,6 +207,13 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     - *When an option ends on its own* (``option_end``). Paper: when the sub-goal is reached or
       "no longer valid". Authors: valid = visible in any of the last 4 frames. Default
       ``"invalid"`` (theirs); ``"lost"``: as soon as it leaves the current frame (ours before).
+      The "random" option (``random_option_end``). Authors: ``max_option_steps`` random actions.
+      Default ``"new_sight"``: it also ends as soon as a sub-goal comes into view (issue 18, the
+      oracle ceiling in README's "oracle decomposition"); ``"steps"``: theirs.
+    - *Sub-goal space*. Authors: objects. Default (issue 18): objects and door frames, a door
+      frame reached only in or at its doorway (:func:`~hiem_sb3.common.subgoals.default_subgoal_label_ids`,
+      :func:`~hiem_sb3.common.subgoals.default_intrinsic_thresholds`); theirs:
+      ``policy_kwargs={"subgoal_label_ids": default_subgoal_label_ids(n_labels, door_frames=False)}``.
     - *Proxy terminal* (``proxy_terminal``). Paper: not stated. Authors: terminal only where the
       sub-goal is reached. Default ``"reached"``; ``"reached_or_lost"``: losing the sub-goal (as
       ``option_end`` defines it) is terminal with reward 0 too (ours before). An episode's real
@@ -265,6 +274,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         None: the scheduled epsilon
     :param option_end: "invalid" (the sub-goal not visible in the last 4 frames ends the option,
         the authors') or "lost" (not in the current frame)
+    :param random_option_end: "new_sight" (the "random" option also ends when a sub-goal label
+        comes into view that was in none of the earlier frames of the history) or "steps" (after
+        ``max_option_steps`` only, the authors')
     :param proxy_terminal: "reached" (the proxy's episode ends only where the sub-goal is reached,
         the authors') or "reached_or_lost"
     :param termination_update: "head" (the authors': termination layer only, loss at s) or
@@ -347,6 +359,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         high_exploration_rate: float | None = 0.1,
         proxy_exploration_rate: float | None = 0.1,
         option_end: str = "invalid",
+        random_option_end: str = "new_sight",
         proxy_terminal: str = "reached",
         termination_update: str = "head",
         beta_next_from: str = "target",
@@ -381,6 +394,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             raise ValueError(f"unknown HIEM variant {variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name, value, choices in (
             ("option_end", option_end, OPTION_ENDS),
+            ("random_option_end", random_option_end, RANDOM_OPTION_ENDS),
             ("proxy_terminal", proxy_terminal, PROXY_TERMINALS),
             ("termination_update", termination_update, TERMINATION_UPDATES),
             ("beta_next_from", beta_next_from, BETA_SOURCES),
@@ -457,6 +471,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.high_exploration_rate = high_exploration_rate
         self.proxy_exploration_rate = proxy_exploration_rate
         self.option_end = option_end
+        self.random_option_end = random_option_end
         self.proxy_terminal = proxy_terminal
         self.termination_update = termination_update
         self.beta_next_from = beta_next_from
@@ -506,7 +521,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         if self.env is not None:
             try:
                 best = self.env.get_attr("label_best_shares")[0]
-                return auto_thresholds(best, self.approach_share, self.approach_fraction)
+                return default_intrinsic_thresholds(best, self.approach_share, self.approach_fraction)
             except AttributeError:
                 pass
             try:
@@ -616,7 +631,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     def _forced_end(
         self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray, visible: np.ndarray | None = None
     ) -> tuple[np.ndarray, ...]:
-        """Option ends not decided by the termination head: reached, lost (``option_end``), too long.
+        """Option ends not decided by the termination head: reached, lost (``option_end``), too long,
+        and under ``random_option_end="new_sight"`` a "random" option seeing a sub-goal appear.
 
         :param shares: label shares of the current frame ``(n, L)``
         :param subgoal: running sub-goal per env
@@ -634,8 +650,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             lost = is_object & ~seen
         else:
             lost = is_object & (share <= 0.0)
-        too_long = (subgoal >= 0) & (option_steps >= self.max_option_steps)
-        return reached, lost, reached | lost | too_long
+        ended = reached | lost | ((subgoal >= 0) & (option_steps >= self.max_option_steps))
+        if self.random_option_end == "new_sight" and visible is not None:
+            ended |= (subgoal == self.random_subgoal) & appeared_subgoals(visible, self.subgoal_label_ids)
+        return reached, lost, ended
 
     # ------------------------------------------------------------------- acting
     def _hierarchy_step(
