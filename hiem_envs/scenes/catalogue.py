@@ -2,7 +2,8 @@
 
 Label ids are stable across scenes and releases (a change is announced in the CHANGELOG).
 Id 0 is "nothing" (background beyond the far plane); the structural labels are never targets
-or sub-goals; every other label is an object that may be a target and a sub-goal.
+(and, but for the door frames in ``hiem_sb3``'s default sub-goal space, never sub-goals); every
+other label is an object that may be a target and a sub-goal.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ LABELS: tuple[str, ...] = STRUCTURAL_LABELS + OBJECT_LABELS
 #: Label name -> id.
 LABEL_IDS: dict[str, int] = {name: i for i, name in enumerate(LABELS)}
 N_LABELS: int = len(LABELS)
-#: Ids of the labels that may be targets and sub-goals (all objects, no structure).
+#: Ids of the labels that may be targets and sub-goals (all objects, no structure; HIEM's default
+#: sub-goal space adds the door frames: ``hiem_sb3.common.subgoals.default_subgoal_label_ids``).
 OBJECT_LABEL_IDS: tuple[int, ...] = tuple(LABEL_IDS[name] for name in OBJECT_LABELS)
 SUBGOAL_LABEL_IDS: tuple[int, ...] = OBJECT_LABEL_IDS
 
