@@ -10,12 +10,12 @@
   A model serves its own image side and larger ones up to twice it by resizing
   (:func:`servable_resolutions`): the packaged 32-px model serves the default 40-px env.
 
-The packaged ``perception_32.pt`` (60 training scenes; ``python -m hiem_envs.perception.train --epochs 15
---threads 2``, then ``--resume --epochs 25``, which restarts the cosine schedule over 25 epochs; the
-checkpoint with the best validation mIoU, epoch 23) scores on 8 test scenes never seen in training:
-mIoU 0.967, pixel accuracy 0.996, depth AbsRel 0.102, RMSE 0.18 m. About 10 % of frames face a wall
-closer than the floor's first visible point: one uniform colour whatever the distance, so depth there
-is ambiguous (AbsRel 0.42 on those frames, 0.065 on the rest).
+The packaged ``perception_32.pt`` (60 training scenes; 25 epochs, then 6 more with the AbsRel term, see
+the README) scores on 8 test scenes never seen in training, against the env's ground truth at each side
+(``benchmarks/perception_accuracy.py --resolution N``): at 32 px mIoU 0.968, pixel accuracy 0.997,
+depth AbsRel 0.094, RMSE 0.19 m; at the default 40 px (resized) mIoU 0.908, pixel accuracy 0.988,
+AbsRel 0.096, RMSE 0.21 m. About 10 % of frames face a wall closer than the floor's first visible
+point: one uniform colour whatever the distance, so depth there is ambiguous.
 """
 
 from hiem_envs.perception.checkpoint import (
