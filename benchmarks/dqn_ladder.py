@@ -127,8 +127,9 @@ def table(runs: list[dict[str, Any]]) -> str:
     :param runs: the recorded runs
     """
 
-    def pm(values: list[float]) -> str:
-        return f"{np.mean(values):.2f} ± {np.std(values):.2f}"
+    def pm(values: list[float], digits: int = 2) -> str:
+        mean = f"{np.mean(values):.{digits}f}"
+        return mean if len(values) == 1 else f"{mean} ± {np.std(values):.{digits}f}"
 
     lines = [
         "| rung | seeds | SR | SPL | greedy SR | greedy SPL | gradient steps | train (s) |",
@@ -139,8 +140,8 @@ def table(runs: list[dict[str, Any]]) -> str:
         if not rows:
             continue
         lines.append(
-            f"| {rung} | {len(rows)} | {pm([r['sr'] for r in rows])} | {pm([r['spl'] for r in rows])} | "
-            f"{pm([r['greedy_sr'] for r in rows])} | {pm([r['greedy_spl'] for r in rows])} | "
+            f"| {rung} | {len(rows)} | {pm([r['sr'] for r in rows])} | {pm([r['spl'] for r in rows], 3)} | "
+            f"{pm([r['greedy_sr'] for r in rows])} | {pm([r['greedy_spl'] for r in rows], 3)} | "
             f"{int(np.mean([r['gradient_steps'] for r in rows])):,} | {np.mean([r['train_s'] for r in rows]):.0f} |"
         )
     return "\n".join(lines)

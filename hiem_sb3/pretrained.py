@@ -30,10 +30,11 @@ PRETRAINED_DIR = Path(__file__).with_name("pretrained")
 
 def _algorithms() -> dict[str, type[BaseAlgorithm]]:
     # imported here: hiem_sb3/__init__ imports this module before it is fully set up
+    from hiem_sb3.dqn import HindsightDQN
     from hiem_sb3.hiem import HIEM
     from hiem_sb3.option_critic import OptionCritic
 
-    return {"HIEM": HIEM, "OptionCritic": OptionCritic}
+    return {"HIEM": HIEM, "HindsightDQN": HindsightDQN, "OptionCritic": OptionCritic}
 
 
 def list_pretrained() -> list[str]:
@@ -77,7 +78,7 @@ def save_pretrained(
 ) -> Path:
     """Write ``NAME.zip`` (without the replay buffer or optimiser statistics) and ``NAME.json``.
 
-    :param model: a trained HIEM or OptionCritic
+    :param model: a trained HIEM, HindsightDQN or OptionCritic
     :param name: the agent's name, e.g. ``"hiem-apartment"``
     :param env_kwargs: keyword arguments of ``gym.make("ObjectSearch-v0", ...)`` it was trained on
     :param out_dir: where to write (default: the package's ``pretrained`` folder)
