@@ -176,3 +176,30 @@ def test_oracle_option_patience_and_random_end(studio_env: Any) -> None:
         DecomposedPolicy(studio_env, option_patience=0)
     with pytest.raises(ValueError, match="option_patience"):
         DecomposedPolicy(studio_env, option_end="lost", option_patience=6)
+
+
+def test_a_model_saved_before_loads_with_its_space_and_random_option(studio_env: Any, tmp_path: Any) -> None:
+    import zipfile
+
+    from stable_baselines3.common.save_util import data_to_json, json_to_data
+
+    objects = default_subgoal_label_ids(N_LABELS, door_frames=False)
+    model = HIEM("MultiInputPolicy", studio_env, policy_kwargs={"net_arch": 16, "subgoal_label_ids": objects}, seed=0)
+    model.save(tmp_path / "new.zip")
+    assert HIEM.load(tmp_path / "new.zip", env=studio_env).random_option_end == "new_sight"
+    # the same save as one written before issue 18: no random_option_end, the space only in the saved attribute
+    with zipfile.ZipFile(tmp_path / "new.zip") as src, zipfile.ZipFile(tmp_path / "old.zip", "w") as dst:
+        for item in src.infolist():
+            payload = src.read(item.filename)
+            if item.filename == "data":
+                data = json_to_data(payload.decode())
+                del data["random_option_end"]
+                data["policy_kwargs"] = {"net_arch": 16}
+                payload = data_to_json(data).encode()
+            dst.writestr(item, payload)
+    old = HIEM.load(tmp_path / "old.zip", env=studio_env)
+    assert old.random_option_end == "steps" and old.subgoal_label_ids == objects  # not today's default space
+    obs, _ = studio_env.reset(seed=0)
+    assert np.array_equal(model.predict(obs, deterministic=True)[0], old.predict(obs, deterministic=True)[0])
+    again = HIEM.load(tmp_path / "old.zip", env=studio_env, random_option_end="new_sight")
+    assert again.random_option_end == "new_sight"

@@ -9,7 +9,7 @@ import os
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
@@ -172,6 +172,8 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     replay_buffer: HIEMReplayBuffer  # type: ignore[assignment]
     #: policy parts that ``learn`` leaves as they are (:meth:`init_from`); saved with the model
     frozen_parts: tuple[str, ...] = ()
+    #: attribute -> the behaviour before it existed, which a model saved without it loads with
+    attributes_before: ClassVar[dict[str, Any]] = {}
     resolution: int
     history: int
     n_labels: int
@@ -289,7 +291,8 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     ) -> SelfAlgo:
         """SB3's ``load``. A model saved when ``buffer_size`` counted transitions per env (before
         0.1.0, as the shipped agents were) keeps that many per env: its number is multiplied by the
-        envs it is loaded with.
+        envs it is loaded with. A save without an attribute of :attr:`attributes_before` gets that
+        attribute's value from before it existed.
 
         :param path: the saved model
         :param env: the env to attach (its ``num_envs`` becomes the model's)
@@ -299,8 +302,11 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         :param force_reset: reset the env before training
         :param kwargs: attributes to set on the loaded model
         """
+        data = _saved_data(path)
+        for name, value in cls.attributes_before.items():
+            if data is not None and name not in data and name not in kwargs:
+                kwargs[name] = value
         if "buffer_size" not in kwargs:
-            data = _saved_data(path)
             if data is not None and "buffer_size_counts" not in data and _is_integer(data.get("buffer_size")):
                 if env is None:
                     n_envs = int(data.get("n_envs", 1))

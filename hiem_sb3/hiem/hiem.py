@@ -331,6 +331,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     }
     policy: HIEMPolicy
     exploration_schedule: Schedule
+    attributes_before: ClassVar[dict[str, Any]] = {"random_option_end": "steps"}  # saved before issue 18
 
     def __init__(
         self,
@@ -537,6 +538,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         kwargs = dict(self.policy_kwargs)
+        saved = getattr(self, "subgoal_label_ids", None)  # set by load(): the saved model's space, not today's default
+        if saved is not None and "subgoal_label_ids" not in kwargs:
+            kwargs["subgoal_label_ids"] = tuple(int(i) for i in saved)
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space, self.action_space, self.lr_schedule, **kwargs
         )
