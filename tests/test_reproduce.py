@@ -413,6 +413,11 @@ def test_the_recipe_picks_the_dqn_rows_algorithm_and_is_part_of_the_settings(tmp
         hiem = build_model(hiem_spec, settings, venv, 0)
         efficient = recipe == "efficient"
         assert (hiem.hindsight_fraction > 0, hiem.return_lower_bound) == (efficient, efficient)
+        # the paper's recipe keeps the authors' sub-goal space (no door frames) and 25-step random options
+        from hiem_envs.scenes.catalogue import LABEL_IDS
+
+        assert (LABEL_IDS["door_frame"] in hiem.subgoal_label_ids) == efficient
+        assert hiem.random_option_end == ("new_sight" if efficient else "steps")
         venv.close()
     # a folder of one recipe refuses a run of the other, naming the setting; folders from before
     # recipes existed were the paper's

@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
 from hiem_sb3.common.extractors import INPUT_KEYS, HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.replay_ratio import replay_ratio_kwargs
-from hiem_sb3.common.subgoals import HISTORY_LENGTH
+from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 from hiem_sb3.reproduce.settings import MethodSpec, Settings, recipe_of
 
 #: side of HIEM's and OC's downsampled maps, and of the env's per-pose pooled keys that spare them the downsampling
@@ -263,7 +263,7 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
         )
     from hiem_sb3 import HIEM, OptionCritic
 
-    policy_kwargs = {"net_arch": s.hidden, "resolution": MAP_RESOLUTION}
+    policy_kwargs: dict[str, Any] = {"net_arch": s.hidden, "resolution": MAP_RESOLUTION}
     if spec.kind == "oc":
         return OptionCritic(
             "MultiInputPolicy",
@@ -276,6 +276,9 @@ def build_model(spec: MethodSpec, settings: Settings, env: Any, seed: int = 0) -
         )
     if spec.kind != "hiem":
         raise ValueError(f"unknown method kind {spec.kind!r}")
+    if not recipe.door_frames:
+        n_labels = int(env.observation_space["target"].n)
+        policy_kwargs["subgoal_label_ids"] = default_subgoal_label_ids(n_labels, door_frames=False)
     return HIEM(
         "MultiInputPolicy",
         env,

@@ -55,6 +55,8 @@ class Recipe:
     :param dqn_kwargs: the DQN row's extra constructor arguments
     :param dqn_buffer_size: the DQN row's replay capacity in transitions (None: ``Settings.dqn_buffer_size``)
     :param hiem_kwargs: extra constructor arguments of every HIEM-class run (proxy stage, h-DQN, the HIEM rows)
+    :param door_frames: door frames are sub-goals of the HIEM-class runs (HIEM's default space); False: the
+        catalogue's objects only, the authors' space
     """
 
     name: str
@@ -63,15 +65,18 @@ class Recipe:
     dqn_kwargs: dict[str, Any] = field(default_factory=dict)
     dqn_buffer_size: int | None = None
     hiem_kwargs: dict[str, Any] = field(default_factory=dict)
+    door_frames: bool = True
 
 
 #: The recipes (``hiem-reproduce --recipe``). "efficient" is HindsightDQN's defaults (n-step returns,
 #: hindsight relabelling over the scene's targets, observed-return lower bounds, gamma 0.95, Adam) at
 #: replay ratio 4, the ladder's best rung (``benchmarks/dqn_ladder.py``, README "A recipe under which RL
 #: learns"); the HIEM-class runs add hindsight relabelling of the extrinsic target and observed-return
-#: lower bounds to the paper's rules.
+#: lower bounds to the paper's rules, in HIEM's default sub-goal space (door frames are sub-goals, the "random"
+#: option ends when a sub-goal comes into view: README "Where the hierarchy fails").
 RECIPES: dict[str, Recipe] = {
-    "paper": Recipe("paper"),
+    # the authors' sub-goal space and 25-step "random" options
+    "paper": Recipe("paper", hiem_kwargs={"random_option_end": "steps"}, door_frames=False),
     "efficient": Recipe(
         "efficient",
         dqn="hindsight",
