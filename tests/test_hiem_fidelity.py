@@ -202,7 +202,9 @@ def test_exploration_rate_per_level(per_level: bool) -> None:
     rates = {"high_exploration_rate": 0.0, "proxy_exploration_rate": 0.0} if per_level else {}
     if not per_level:
         rates = {"high_exploration_rate": None, "proxy_exploration_rate": None}
-    model = small_model(variant="hiem-low", exploration_fraction=1e9, exploration_initial_eps=1.0, **rates)
+    model = small_model(  # epsilon stays 1 throughout
+        variant="hiem-low", exploration_fraction=1.0, exploration_initial_eps=1.0, exploration_final_eps=1.0, **rates
+    )
     k_sofa = model.subgoal_label_ids.index(SOFA)
     with th.no_grad():  # the high level wants the sofa, the proxy wants to move forward
         model.policy.high.q_head.bias.fill_(0.0)

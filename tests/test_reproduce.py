@@ -262,14 +262,12 @@ def test_parallel_jobs_and_runs_of_different_methods_add_up(tmp_path: Path) -> N
 
 
 def test_batched_evaluation_matches_evaluate(quick_run: tuple[Path, dict]) -> None:
-    from stable_baselines3 import DQN
-
-    from hiem_sb3 import evaluate, load_episodes
+    from hiem_sb3 import HindsightDQN, evaluate, load_episodes
 
     out, _ = quick_run
     episodes = load_episodes(out / "episodes.json")
-    for key, model in (
-        ("dqn", DQN.load(out / "methods" / "dqn" / "seed0" / "model.zip", device="cpu")),
+    for key, model in (  # the default recipe's DQN row is a HindsightDQN
+        ("dqn", HindsightDQN.load(out / "methods" / "dqn" / "seed0" / "model.zip", device="cpu")),
         ("hiem", load(out / "methods" / "hiem" / "seed0" / "model.zip")),
     ):
         spec = QUICK.methods[key]

@@ -128,7 +128,7 @@ class HIEMReplayBuffer(ReplayBuffer):
         # before any array exists: a refused size leaves nothing half-built
         check_memory(
             lambda buffer_size, history: self.memory_needed(
-                buffer_size, n_envs, resolution, history, n_labels, n_subgoals
+                buffer_size, n_envs, resolution, history, n_labels, n_subgoals, len(target_ids)
             ),
             {"buffer_size": int(buffer_size), "history": int(history)},
             f"HIEMReplayBuffer ({n_envs} envs, {resolution} x {resolution} maps of {n_labels} labels)",
@@ -176,7 +176,7 @@ class HIEMReplayBuffer(ReplayBuffer):
 
     @staticmethod
     def memory_needed(
-        buffer_size: int, n_envs: int, resolution: int, history: int, n_labels: int, n_subgoals: int
+        buffer_size: int, n_envs: int, resolution: int, history: int, n_labels: int, n_subgoals: int, n_targets: int = 0
     ) -> int:
         """Bytes the arrays of a buffer with these sizes take (what :meth:`memory_bytes` reports once built).
 
@@ -186,12 +186,15 @@ class HIEMReplayBuffer(ReplayBuffer):
         :param history: frames per stacked observation
         :param n_labels: labels of the catalogue
         :param n_subgoals: sub-goals including "random"
+        :param n_targets: the scene's targets kept for hindsight relabelling (``target_ids``)
         """
         buffer_size = per_env_capacity(buffer_size, n_envs)
         frames = (2 * buffer_size + 2 * history) * n_envs * resolution * resolution * (n_labels + 1)
-        # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool, int64 hits
-        rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals + 8)
-        return int(frames + rows + n_envs * (4 * history + 8 + 1))  # + ring positions, history, episode starts
+        # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool, int64 hits,
+        # uint16 steps to each target
+        rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals + 8 + 2 * n_targets)
+        # + ring positions, history, episode starts; the target ids and their slot per label
+        return int(frames + rows + n_envs * (4 * history + 8 + 1) + 8 * (n_targets + n_labels))
 
     def memory_bytes(self) -> int:
         """Bytes held by the buffer's arrays (allocated, whether filled or not)."""
