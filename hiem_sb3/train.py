@@ -6,7 +6,8 @@ Example::
         --frames 2e5 --hyperparams my.yml --out runs/x --seed 0
 
 - ``--algo``: ``hiem``, ``hiem-proxy``, ``hiem-low``, ``hiem-term``, ``h-dqn`` (:class:`~hiem_sb3.HIEM`
-  and its variants), ``oc`` (:class:`~hiem_sb3.OptionCritic`), ``dqn`` and ``a2c`` (SB3's, on HIEM's
+  and its variants), ``oc`` (:class:`~hiem_sb3.OptionCritic`), ``hindsight-dqn``
+  (:class:`~hiem_sb3.HindsightDQN`, the efficient recipe's DQN), ``dqn`` and ``a2c`` (SB3's, on HIEM's
   inputs through :class:`~hiem_sb3.HIEMTrunkExtractor` and a ``frame_stack``-frame history).
 - Hyperparameters come from a YAML file in the rl-zoo's format (one entry per env id;
   ``n_timesteps``, ``policy``, ``n_envs``, ``frame_stack``, ``policy_kwargs`` as a ``"dict(...)"``
@@ -77,9 +78,9 @@ from hiem_sb3.common.optim import FlatRMSprop
 
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 HIEM_VARIANTS = ("hiem", "hiem-proxy", "hiem-low", "hiem-term", "h-dqn")
-ALGOS = (*HIEM_VARIANTS, "oc", "dqn", "a2c")
+ALGOS = (*HIEM_VARIANTS, "oc", "dqn", "hindsight-dqn", "a2c")
 #: algorithms that act epsilon-greedily (evaluated with ``--eval-epsilon``); A2C samples its policy
-EPSILON_GREEDY = (*HIEM_VARIANTS, "oc", "dqn")
+EPSILON_GREEDY = (*HIEM_VARIANTS, "oc", "dqn", "hindsight-dqn")
 VEC_ENVS = ("auto", "dummy", "native")
 #: rl-zoo keys that are not constructor arguments
 SPECIAL_KEYS = ("n_timesteps", "policy", "n_envs", "frame_stack")
@@ -448,9 +449,14 @@ def algorithm_class(algo: str) -> type[BaseAlgorithm]:
 
     :param algo: one of :data:`ALGOS`
     """
-    from hiem_sb3 import HIEM, OptionCritic
+    from hiem_sb3 import HIEM, HindsightDQN, OptionCritic
 
-    classes: dict[str, type[BaseAlgorithm]] = {"oc": OptionCritic, "dqn": DQN, "a2c": A2C}
+    classes: dict[str, type[BaseAlgorithm]] = {
+        "oc": OptionCritic,
+        "dqn": DQN,
+        "hindsight-dqn": HindsightDQN,
+        "a2c": A2C,
+    }
     return classes.get(algo, HIEM)
 
 
