@@ -14,6 +14,8 @@ import numpy as np
 
 #: ``steps_to_first_hit`` where the target was not reached in the rest of the stored episode
 NOT_REACHED = np.iinfo(np.uint16).max
+#: scene targets that fit one int64 hit mask
+MAX_TARGETS = 63
 
 
 def steps_to_first_hit(hits: np.ndarray, n_targets: int) -> np.ndarray:
@@ -138,9 +140,17 @@ def scene_task(env: Any, owner: str) -> tuple[np.ndarray, np.ndarray]:
             f"{owner}: hindsight relabelling needs an env with target labels and success thresholds "
             "(ObjectSearch-v0's `targets` and `label_thresholds`) to compute the rewards of relabelled targets"
         )
-    if targets.size > 63:
-        raise ValueError(f"{owner}: at most 63 targets fit the hit masks, got {targets.size}")
+    if targets.size > MAX_TARGETS:
+        raise ValueError(f"{owner}: at most {MAX_TARGETS} targets fit the hit masks, got {targets.size}")
     return targets, thresholds[targets]
 
 
-__all__ = ["NOT_REACHED", "hit_masks", "scene_task", "nstep_window", "relabel_targets", "steps_to_first_hit"]
+__all__ = [
+    "MAX_TARGETS",
+    "NOT_REACHED",
+    "hit_masks",
+    "nstep_window",
+    "relabel_targets",
+    "scene_task",
+    "steps_to_first_hit",
+]

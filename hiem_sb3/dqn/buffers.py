@@ -28,8 +28,8 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 
 from hiem_envs.memory import check_memory
-from hiem_sb3.common.buffers import HIEMFrame, unit_float
-from hiem_sb3.common.hindsight import NOT_REACHED, nstep_window, relabel_targets, steps_to_first_hit
+from hiem_sb3.common.buffers import HIEMFrame, per_env_capacity, unit_float
+from hiem_sb3.common.hindsight import MAX_TARGETS, NOT_REACHED, nstep_window, relabel_targets, steps_to_first_hit
 
 
 class HindsightSamples(NamedTuple):
@@ -104,9 +104,9 @@ class HindsightReplayBuffer(ReplayBuffer):
         n_labels = int(target_space.n)
         if not target_ids:
             raise ValueError("HindsightReplayBuffer needs the scene's target label ids (target_ids)")
-        if len(target_ids) > 63:
-            raise ValueError(f"at most 63 targets fit the hit masks, got {len(target_ids)}")
-        rows = max(int(buffer_size) // n_envs, 1)
+        if len(target_ids) > MAX_TARGETS:
+            raise ValueError(f"at most {MAX_TARGETS} targets fit the hit masks, got {len(target_ids)}")
+        rows = per_env_capacity(buffer_size, n_envs)
         check_memory(
             lambda buffer_size: self.memory_needed(buffer_size, n_envs, resolution, n_labels, len(target_ids)),
             {"buffer_size": int(buffer_size)},
@@ -150,7 +150,7 @@ class HindsightReplayBuffer(ReplayBuffer):
         :param n_labels: labels of the catalogue
         :param n_targets: targets of the scene
         """
-        rows = max(int(buffer_size) // n_envs, 1) * n_envs
+        rows = per_env_capacity(buffer_size, n_envs) * n_envs
         frame = resolution * resolution * (n_labels + 1)
         return int(rows * (2 * frame + 4 + 8 * 3 + 1 + 2 * n_targets + 8))
 

@@ -14,7 +14,8 @@ from torch.nn import functional as F
 
 from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame
-from hiem_sb3.common.hindsight import hit_masks, scene_task
+from hiem_sb3.common.frames import max_depth_of
+from hiem_sb3.common.hindsight import MAX_TARGETS, hit_masks, scene_task
 from hiem_sb3.common.networks import check_object_search_space
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
@@ -228,8 +229,9 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
             return
         res = int(self.policy_kwargs.get("resolution", 10))
         n_labels = int(space["target"].n)
+        n_envs = self.n_envs
         check_memory(
-            lambda buffer_size: HindsightReplayBuffer.memory_needed(buffer_size, self.n_envs, res, n_labels, 63),
+            lambda buffer_size: HindsightReplayBuffer.memory_needed(buffer_size, n_envs, res, n_labels, MAX_TARGETS),
             {"buffer_size": int(self.buffer_size)},
             f"HindsightDQN's replay buffer ({self.n_envs} envs, {res} x {res} maps)",
         )
@@ -243,8 +245,6 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
         self.policy = self.policy.to(self.device)
         self.resolution, self.history = int(self.policy.resolution), int(self.policy.history)
         self.n_labels = int(self.policy.n_labels)
-        from hiem_sb3.common.frames import max_depth_of
-
         self.max_depth = max_depth_of(self.observation_space)
         if self.target_ids is None or self.thresholds is None:  # load() brings them back with the model
             self.target_ids, self.thresholds = scene_task(self.env, "HindsightDQN")
