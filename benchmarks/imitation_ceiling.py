@@ -1,7 +1,7 @@
 """Imitation ceilings: DAgger into each learned part, with privileged teachers (issue 18).
 
 How well can the agents' networks act on their own inputs (4 frames of 10 x 10 pooled maps) when
-they are taught directly? Each part is trained by DAgger (:mod:`hiem_sb3.common.imitation`) with
+they are taught directly? Each part is trained by DAgger (:mod:`hiem_sb3.privileged.imitation`) with
 a privileged teacher, inside the real model class, and then evaluated through
 :func:`hiem_sb3.evaluate` on ``hiem-reproduce``'s fixed episodes (``make_episodes(env, 100,
 2021)``), at the authors' protocol (epsilon 0.1, ``deterministic=False``) and greedy:
@@ -44,8 +44,8 @@ from _common import git_state
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_sb3.common.evaluation import Episode, evaluate, make_episodes
-from hiem_sb3.common.imitation import HIERARCHY_LEVELS, FlatPart, HierarchyPart, check_parts, dagger
-from hiem_sb3.common.oracles import DecomposedPolicy
+from hiem_sb3.privileged.imitation import HIERARCHY_LEVELS, FlatPart, HierarchyPart, check_parts, dagger
+from hiem_sb3.privileged.oracles import DecomposedPolicy
 from hiem_sb3.reproduce import LAPTOP, build_model, make_env
 
 #: evaluation protocol name -> (deterministic, epsilon)

@@ -1,7 +1,7 @@
 """Where does the hierarchy fail? Decomposed oracles on the apartment's fixed episodes (issues 11, 18).
 
 **Privileged diagnostics**: the oracle parts read the true pose and map
-(:mod:`hiem_sb3.common.oracles`); nothing here is used in training.
+(:mod:`hiem_sb3.privileged.oracles`); nothing here is used in training.
 
 Each row is a sub-goal space and its option rules, measured by the ceiling of a hierarchy over
 it: oracle high over oracle low, with the greedy oracle high (one option of look-ahead) and the
@@ -48,13 +48,13 @@ from _common import git_state
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_sb3.common.evaluation import evaluate, make_episodes
-from hiem_sb3.common.oracles import DecomposedPolicy
 from hiem_sb3.common.subgoals import (
     DOOR_FRAME_THRESHOLD,
     HISTORY_LENGTH,
     default_intrinsic_thresholds,
     default_subgoal_label_ids,
 )
+from hiem_sb3.privileged.oracles import DecomposedPolicy
 
 #: row name -> (door frames, oracle low keeps view, random option end, option patience)
 ROWS: dict[str, tuple[bool, bool, str, int]] = {

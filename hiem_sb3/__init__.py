@@ -1,6 +1,7 @@
 """Stable-Baselines3 extension: HIEM, the paper's baselines, metrics and evaluation for ObjectSearch-v0."""
 
-from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
+from hiem_sb3 import _deprecated
+from hiem_sb3.common.baselines import RandomPolicy
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
@@ -9,6 +10,9 @@ from hiem_sb3.dqn import HindsightDQN, HindsightDQNPolicy
 from hiem_sb3.hiem import HIEM, HIEMPolicy
 from hiem_sb3.option_critic import OptionCritic, OptionCriticPolicy
 from hiem_sb3.pretrained import list_pretrained, load_pretrained, pretrained_info
+from hiem_sb3.privileged import OraclePolicy
+
+_deprecated.install()  # the old paths of the privileged code, for one release
 
 __version__ = "0.1.0"
 

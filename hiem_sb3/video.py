@@ -153,9 +153,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     :param argv: command-line arguments (default: ``sys.argv[1:]``)
     """
     import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
-    from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
+    from hiem_sb3.common.baselines import RandomPolicy
     from hiem_sb3.hiem import HIEM
     from hiem_sb3.pretrained import list_pretrained, load_pretrained, pretrained_info
+    from hiem_sb3.privileged import OraclePolicy
     from hiem_sb3.train import parse_key_values
 
     args = _parse_args(argv)

@@ -12,8 +12,9 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from hiem_envs import LABELS
-from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
+from hiem_sb3.common.baselines import RandomPolicy
 from hiem_sb3.common.evaluation import Episode, evaluate, load_episodes, make_episodes, save_episodes
+from hiem_sb3.privileged import OraclePolicy
 
 from .conftest import tiny_spec
 

@@ -19,8 +19,8 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_sb3 import HIEM, RandomPolicy, evaluate, make_episodes, wrap_history
-from hiem_sb3.common import imitation
-from hiem_sb3.common.imitation import (
+from hiem_sb3.privileged import imitation
+from hiem_sb3.privileged.imitation import (
     DAggerHierarchy,
     FlatPart,
     FrameTable,
@@ -138,10 +138,7 @@ def _privileged_ids(venv: Any) -> set[int]:
 
 def _is_teacher(obj: Any) -> bool:
     cls = type(obj)
-    return bool(getattr(cls, "privileged", False)) or cls.__module__ in (
-        "hiem_sb3.common.imitation",
-        "hiem_sb3.common.oracles",
-    )
+    return bool(getattr(cls, "privileged", False)) or cls.__module__.startswith("hiem_sb3.privileged.")
 
 
 def privileged_references(model: Any, privileged: set[int]) -> list[str]:
@@ -207,7 +204,8 @@ def test_the_reference_check_finds_a_leak(rl_models: list[tuple[str, Any, set[in
 
 
 def test_rl_code_does_not_import_the_teachers() -> None:
-    # a fresh interpreter imports the training code and builds every RL row: the teachers' modules stay unloaded
+    # a fresh interpreter imports the training code and builds every RL row: the teachers' modules stay
+    # unloaded (only the Oracle row's policy, which hiem_sb3 re-exports, is; the static boundary is test_privileged)
     code = f"""
 import sys
 from dataclasses import replace
@@ -217,11 +215,12 @@ for recipe, key in {RECIPE_ROWS!r}:
     s = replace(QUICK, recipe=recipe, resolution=32, buffer_size=200, dqn_buffer_size=200)
     spec = s.methods[key]
     build_model(spec, s, make_vec(s, spec, n_envs=2, seed=0), seed=0)
-print(sorted(m for m in sys.modules if m.split(".")[-1] in ("imitation", "oracles")))
+teachers = [m for m in sys.modules if m.startswith("hiem_sb3.privileged.") and m != hiem_sb3.OraclePolicy.__module__]
+print("hiem_sb3.privileged.oracle_policy" in sys.modules, sorted(teachers))
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] == "[]"
+    assert out.stdout.strip().splitlines()[-1] == "True []"
 
 
 # ----------------------------------------------------------------------------- (3) a tiny run learns

@@ -10,8 +10,8 @@ import pytest
 from hiem_sb3 import HIEM
 from hiem_sb3.common.baselines import RandomPolicy
 from hiem_sb3.common.evaluation import evaluate, make_episodes
-from hiem_sb3.common.oracles import DecomposedPolicy, SubgoalMaps
 from hiem_sb3.common.subgoals import DOOR_FRAME_LABEL_ID, default_subgoal_label_ids, door_frame_subgoals
+from hiem_sb3.privileged.oracles import DecomposedPolicy, SubgoalMaps
 
 N_LABELS = 41
 

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 from hiem_sb3 import HIEM
-from hiem_sb3.common.oracles import DecomposedPolicy, SubgoalMaps
 from hiem_sb3.common.subgoals import (
     DOOR_FRAME_LABEL_ID,
     appeared_subgoals,
     default_intrinsic_thresholds,
     default_subgoal_label_ids,
 )
+from hiem_sb3.privileged.oracles import DecomposedPolicy, SubgoalMaps
 
 N_LABELS = 41
 SOFA, TV = 5, 6

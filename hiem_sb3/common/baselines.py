@@ -1,8 +1,10 @@
-"""The Oracle and Random rows of the paper's Table I, as policies with SB3-style ``predict``.
+"""The Random row of the paper's Table I, as a policy with SB3-style ``predict``.
 
-Both ignore the observation (paper, section IV-B: "the robot ignores its observation and
-performs the optimal action and a random action respectively"). They are not trainable and
-have no ``learn``; use them with :func:`hiem_sb3.common.evaluation.evaluate`.
+It ignores the observation (paper, section IV-B: "the robot ignores its observation and performs
+the optimal action and a random action respectively"). It is not trainable and has no ``learn``;
+use it with :func:`hiem_sb3.common.evaluation.evaluate`. The Oracle row reads privileged env
+state, so it lives apart: :class:`hiem_sb3.privileged.OraclePolicy` (the old name
+``hiem_sb3.common.baselines.OraclePolicy`` is served by :mod:`hiem_sb3._deprecated` for one release).
 """
 
 from __future__ import annotations
@@ -14,8 +16,11 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
 
-def _batch_size(observation: Any) -> int | None:
-    """Batch size of an ObjectSearch-v0 observation, None when it is a single one."""
+def batch_size(observation: Any) -> int | None:
+    """Batch size of an ObjectSearch-v0 observation, None when it is a single one.
+
+    :param observation: an ObjectSearch-v0 dict observation, single or batched
+    """
     if isinstance(observation, dict):
         if "segmentation" in observation:
             seg = np.asarray(observation["segmentation"])
@@ -25,64 +30,13 @@ def _batch_size(observation: Any) -> int | None:
     raise TypeError(f"expected an ObjectSearch-v0 dict observation, got {type(observation).__name__}")
 
 
-def _shape_like(actions: np.ndarray, n: int | None) -> np.ndarray:
-    # SB3's predict returns a 0-d action for a single observation and (n,) for a batch
-    return actions if n is not None else actions.reshape(())
+def shape_like(actions: np.ndarray, n: int | None) -> np.ndarray:
+    """Actions shaped as SB3's ``predict`` returns them: 0-d for a single observation, ``(n,)`` for a batch.
 
-
-class OraclePolicy:
-    """Follows a shortest path to the target: the Oracle row of Table I.
-
-    **Privileged**: it reads the environment's true pose and BFS distances through
-    ``env.unwrapped.optimal_actions()`` (``env_method`` for a VecEnv) and ignores the
-    observation. It is an upper bound for SR/SPL, not a method. It acts on the env's *current*
-    state, so call ``predict`` with the observation the same env just returned.
-
-    :param env: the ObjectSearch-v0 env the policy acts in (wrapped or not) or a VecEnv of such envs
-    :param seed: seed for breaking ties between equally short actions when ``deterministic=False``
+    :param actions: one action per sub-env, ``(n or 1,)``
+    :param n: the observation's :func:`batch_size`
     """
-
-    #: This policy uses information the agent may not see (true pose, map, object positions).
-    privileged = True
-
-    def __init__(self, env: gym.Env | VecEnv, seed: int | None = None) -> None:
-        if isinstance(env, VecEnv):
-            env.env_method("optimal_actions", indices=[0])  # fail now, not mid-evaluation
-        elif not hasattr(env.unwrapped, "optimal_actions"):
-            raise TypeError("OraclePolicy needs an ObjectSearch-v0 env (its unwrapped env has no optimal_actions)")
-        self.env = env
-        self.rng = np.random.default_rng(seed)
-
-    def _optimal(self) -> list[list[int]]:
-        if isinstance(self.env, VecEnv):
-            return list(self.env.env_method("optimal_actions"))
-        return [self.env.unwrapped.optimal_actions()]  # type: ignore[attr-defined]
-
-    def predict(
-        self,
-        observation: Any,
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, Any]:
-        """The first shortest-path action (or a random one of them when not deterministic).
-
-        :param observation: an ObjectSearch-v0 observation, single or batched (only its batch size is used)
-        :param state: passed back unchanged
-        :param episode_start: unused
-        :param deterministic: take the first optimal action instead of a random one
-        :return: actions, ``state``
-        """
-        n = _batch_size(observation)
-        optimal = self._optimal()
-        if len(optimal) != (n or 1):
-            raise ValueError(f"observation batch of {n or 1} but the env has {len(optimal)} sub-envs")
-        actions = []
-        for acts in optimal:
-            if not acts:  # only at a goal pose, where the episode has already ended
-                acts = [0]
-            actions.append(acts[0] if deterministic else acts[int(self.rng.integers(len(acts)))])
-        return _shape_like(np.array(actions, dtype=np.int64), n), state
+    return actions if n is not None else actions.reshape(())
 
 
 class RandomPolicy:
@@ -116,5 +70,5 @@ class RandomPolicy:
         :param deterministic: ignored: the Random baseline is random at test time too
         :return: actions, ``state``
         """
-        n = _batch_size(observation)
-        return _shape_like(self.rng.integers(self.n_actions, size=n or 1), n), state
+        n = batch_size(observation)
+        return shape_like(self.rng.integers(self.n_actions, size=n or 1), n), state

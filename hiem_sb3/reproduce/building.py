@@ -14,10 +14,11 @@ from stable_baselines3 import A2C, DQN
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from hiem_sb3.common.baselines import OraclePolicy, RandomPolicy
+from hiem_sb3.common.baselines import RandomPolicy
 from hiem_sb3.common.extractors import INPUT_KEYS, HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.replay_ratio import replay_ratio_kwargs
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
+from hiem_sb3.privileged import OraclePolicy
 from hiem_sb3.reproduce.settings import MethodSpec, Settings, recipe_of
 
 #: side of HIEM's and OC's downsampled maps, and of the env's per-pose pooled keys that spare them the downsampling
@@ -94,6 +95,18 @@ class VecHistory(VecEnvWrapper):
     def _stacked(self) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self._stack.items()}
 
+    def get_state(self) -> dict[str, np.ndarray]:
+        """The stacked histories (for checkpoints: :func:`~hiem_sb3.common.checkpoints.vec_env_state`)."""
+        return self._stacked()
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`get_state`.
+
+        :param state: from :meth:`get_state`
+        """
+        for k, stack in self._stack.items():
+            stack[:] = state[k]
+
     def reset(self) -> VecEnvObs:
         """Reset the wrapped VecEnv; each history is its first observation, repeated."""
         obs = self.venv.reset()
@@ -134,6 +147,16 @@ class VecPredictedPerception(VecEnvWrapper):
     def __init__(self, venv: VecEnv, perception: Any) -> None:
         super().__init__(venv)
         self.perception = perception
+
+    def get_state(self) -> dict[str, Any]:
+        """Nothing: the predictions are functions of the observations (for checkpoints)."""
+        return {}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Nothing to restore (:meth:`get_state`).
+
+        :param state: from :meth:`get_state`
+        """
 
     def _predicted(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = dict(obs)

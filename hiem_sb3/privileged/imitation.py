@@ -1,7 +1,7 @@
 """DAgger into the learned parts of the agents, with privileged teachers: imitation ceilings (issue 18).
 
 **Privileged, for diagnostics only; never used by an RL row.** The teachers read the env's true
-pose, its BFS distances and the decomposed oracles' tables (:mod:`hiem_sb3.common.oracles`); the
+pose, its BFS distances and the decomposed oracles' tables (:mod:`hiem_sb3.privileged.oracles`); the
 learner reads only the agents' own inputs. The question answered: how well can each learned
 part act on those inputs when it is taught directly, instead of learning from reward?
 
@@ -22,7 +22,7 @@ HIEM's hierarchy state hold for the same observations (``tests/test_imitation.py
   teacher: the Oracle's actions (every action that shortens the BFS path to the target by one);
   roll-ins are batched over many episodes at once (:class:`FlatPart`).
 - ``"high"``: HIEM's Q_h^e over the valid sub-goals, over the oracle low; teacher: the greedy
-  oracle high of :class:`~hiem_sb3.common.oracles.DecomposedPolicy` (no switching).
+  oracle high of :class:`~hiem_sb3.privileged.oracles.DecomposedPolicy` (no switching).
 - ``"proxy"``: HIEM's proxy Q_l^i, under the oracle high; teacher: every action on a shortest path
   to the sub-goal's reached poses (the proxy does not see the target).
 - ``"low"``: HIEM's extrinsic Q_l^e, under the oracle high; teacher: the oracle low's actions
@@ -58,7 +58,7 @@ from hiem_sb3.common.buffers import unit_float
 from hiem_sb3.common.evaluation import Episode, evaluate
 from hiem_sb3.common.extractors import HIEMTrunkExtractor
 from hiem_sb3.common.frames import make_frame, max_depth_of
-from hiem_sb3.common.oracles import DecomposedPolicy
+from hiem_sb3.privileged.oracles import DecomposedPolicy
 
 #: the learned parts DAgger can train, in the order the benchmark runs them
 IMITATION_PARTS = ("flat", "high", "proxy", "low")
@@ -534,7 +534,7 @@ class FlatPart(ImitationPart):
 
 # ----------------------------------------------------------------------------- the hierarchy
 class DAggerHierarchy(DecomposedPolicy):
-    """A :class:`~hiem_sb3.common.oracles.DecomposedPolicy` that labels the states it visits with a
+    """A :class:`~hiem_sb3.privileged.oracles.DecomposedPolicy` that labels the states it visits with a
     teacher and lets the teacher act with probability ``beta``. **Privileged.**
 
     ``part="high"`` (learned high over the oracle low) labels every step with the greedy oracle
