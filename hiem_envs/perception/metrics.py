@@ -11,8 +11,8 @@ class PerceptionMetrics:
     """Confusion matrix and depth error sums, accumulated batch by batch.
 
     mean IoU averages the IoU of the labels present in the ground truth of everything seen
-    (a label never seen contributes nothing); AbsRel is mean(|pred - gt| / gt) and RMSE is
-    sqrt(mean((pred - gt)^2)) over all pixels, in metres.
+    (a label never seen contributes nothing); AbsRel is ``mean(|pred - gt| / gt)`` and RMSE is
+    ``sqrt(mean((pred - gt)^2))`` over all pixels, in metres.
 
     :param n_labels: number of segmentation labels
     """
