@@ -187,11 +187,17 @@ def test_prioritised_replay_favours_large_errors_and_weights_them_down() -> None
     buf = _buffer(n_steps=1, prioritized=True, priority_alpha=1.0, priority_beta=1.0)
     for t in range(5):
         buf.add(_frame([t]), _frame([t + 1]), np.array([0]), np.zeros(1), np.array([t == 4]), [{}], hits=np.zeros(1))
-    buf.update_priorities(np.arange(5), np.array([10.0, 0.0, 0.0, 0.0, 0.0]))
+    # TD error 4 on row 0, 1 elsewhere: row 0 has priority 4.001 of 8.005 (the 1e-3 floor added), half the
+    # draws against a fifth when uniform, so every batch also holds the other rows
+    buf.update_priorities(np.arange(5), np.array([4.0, 1.0, 1.0, 1.0, 1.0]))
     s = buf.sample(1000)
-    assert (s.indices == 0).mean() > 0.95
+    first = s.indices == 0
+    assert 0.44 < first.mean() < 0.56
+    assert set(s.indices[~first].tolist()) == {1, 2, 3, 4}
+    # importance weights (N P(i))^-beta over their maximum: priority 1.001 / 4.001 on row 0, 1 elsewhere
     w = s.weights.numpy()
-    assert w[s.indices == 0].max() < w[s.indices != 0].min() if (s.indices != 0).any() else True
+    np.testing.assert_allclose(w[first], 1.001 / 4.001, rtol=1e-5)
+    np.testing.assert_allclose(w[~first], 1.0, rtol=1e-5)
 
 
 # --------------------------------------------------------------------------- the algorithm
@@ -205,14 +211,24 @@ def _studio_env(n_envs: int = 4) -> object:
 def test_the_hit_mask_of_the_episode_target_is_the_env_reward() -> None:
     env = _studio_env()
     model = HindsightDQN("CnnPolicy", env, learning_starts=10**6, buffer_size=4000, seed=0)
-    model.learn(2000)
     buf = model.replay_buffer
+    # the buffer keeps no rewards (the hit bits carry them): record the env's reward of every stored row
+    rewards = np.full((buf.buffer_size, buf.n_envs), np.nan)
+    add = buf.add
+
+    def recording_add(*args: object, **kwargs: object) -> None:
+        rewards[buf.pos] = np.asarray(args[3]).reshape(buf.n_envs)
+        add(*args, **kwargs)  # type: ignore[arg-type]
+
+    buf.add = recording_add  # type: ignore[method-assign]
+    model.learn(2000)
     n = buf.size()
+    assert not buf.full and not np.isnan(rewards[:n]).any()
     own = (buf.hits[:n] >> buf.target_slots[:n]) & 1
-    ended_by_success = buf.dones[:n] & (own == 1)
-    assert ended_by_success.any()
-    # the episode ends on its target exactly where the env gave reward: a hit ends the episode
-    assert not ((own == 1) & ~buf.dones[:n]).any()
+    # row by row, the hit bit of the episode's own target is the env's reward
+    np.testing.assert_array_equal(own.astype(np.float64), rewards[:n])
+    assert own.sum() > 0
+    assert not ((own == 1) & ~buf.dones[:n]).any()  # and a hit ends the episode
 
 
 def test_hindsight_relabelling_refuses_an_env_without_target_labels() -> None:
@@ -241,8 +257,27 @@ def test_save_load_predict_round_trip(tmp_path: object) -> None:
     path = f"{tmp_path}/dqn.zip"
     model.save(path)
     loaded = HindsightDQN.load(path, env=env)
-    obs = env.reset()
-    a, state = model.predict(obs, deterministic=True)
-    b, _ = loaded.predict(obs, deterministic=True)
-    np.testing.assert_array_equal(a, b)
-    assert state.seg.shape == (2, 4, 10, 10, loaded.n_labels)
+    saved, restored = model.policy.state_dict(), loaded.policy.state_dict()
+    assert saved.keys() == restored.keys()
+    for key, tensor in saved.items():
+        assert th.equal(tensor, restored[key]), key
+    # 100 steps of random play: both models see the same frame histories and give the same values
+    rng = np.random.default_rng(0)
+    obs, starts = env.reset(), np.ones(2, dtype=bool)
+    state_a = state_b = None
+    q_a, q_b, acts_a, acts_b = [], [], [], []
+    for _ in range(100):
+        a, state_a = model.predict(obs, state_a, starts, deterministic=True)
+        b, state_b = loaded.predict(obs, state_b, starts, deterministic=True)
+        acts_a.append(a)
+        acts_b.append(b)
+        target = th.as_tensor(obs["target"])
+        with th.no_grad():
+            q_a.append(model.policy.q_net(*model._as_tensors(state_a.seg, state_a.depth), target))
+            q_b.append(loaded.policy.q_net(*loaded._as_tensors(state_b.seg, state_b.depth), target))
+        obs, _, starts, _ = env.step(rng.integers(6, size=2))
+    assert state_a.seg.shape == (2, 4, 10, 10, loaded.n_labels)
+    np.testing.assert_array_equal(np.concatenate(acts_a), np.concatenate(acts_b))
+    q_a_all, q_b_all = th.cat(q_a).numpy(), th.cat(q_b).numpy()
+    np.testing.assert_array_equal(q_a_all, q_b_all)
+    assert np.ptp(q_a_all, axis=0).min() > 0  # the values depend on the observation
