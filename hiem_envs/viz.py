@@ -305,6 +305,7 @@ def render_map(
     target: str | None = None,
     reserve: Sequence[Pose] | None = None,
     end_label: str = "end",
+    legend_objects: bool = True,
 ) -> MapPicture:
     """Draw a scene from above (y points up), with the parts' places: see :func:`draw_map`.
 
@@ -325,6 +326,8 @@ def render_map(
     :param reserve: poses whose path room names keep clear of (default: ``trajectory``; a video passes
         the whole episode so the names stay put)
     :param end_label: the legend's name for the path's end marker (a video's frames say "robot")
+    :param legend_objects: list every object drawn in the legend; False: only the target's (panels tiled side
+        by side, which would each repeat the same object rows)
     """
     trajectory = [tuple(int(v) for v in p) for p in trajectory] if trajectory else []  # type: ignore[misc]
     _check_subgoals(trajectory, subgoals)
@@ -380,7 +383,9 @@ def render_map(
         _draw_robot(img, robot, frame)
     entries: list[LegendEntry] = []
     if legend:
-        entries = _legend_entries(spec, grid, scale, trajectory, subgoals, robot, has_goals, target, end_label)
+        entries = _legend_entries(
+            spec, grid, scale, trajectory, subgoals, robot, has_goals, target, end_label, legend_objects
+        )
     panel = _legend_panel(entries, h) if entries else np.zeros((h, 0, 3), dtype=np.uint8)
     body = np.full((h, w + panel.shape[1], 3), 255, dtype=np.uint8)
     body[:, :w] = img
@@ -424,6 +429,7 @@ def env_picture(
     legend: bool = True,
     robot: bool = True,
     goals: bool = True,
+    legend_objects: bool = True,
 ) -> MapPicture:
     """The map of an ObjectSearch-v0 env's scene, for its current target: see ``ObjectSearchEnv.top_down_map``.
 
@@ -437,6 +443,7 @@ def env_picture(
     :param legend: draw the legend
     :param robot: mark the robot's current pose when there is no trajectory
     :param goals: shade the cells from which the target counts as found
+    :param legend_objects: list every object in the legend; False: only the target's
     """
     base = env.unwrapped
     target, grid = int(base.target), base.grid
@@ -467,6 +474,7 @@ def env_picture(
         legend=legend,
         title=text,
         target=LABELS[target],
+        legend_objects=legend_objects,
     )
 
 
@@ -546,6 +554,7 @@ def _legend_entries(
     goals: bool,
     target: str | None,
     end_label: str = "end",
+    objects: bool = True,
 ) -> list[LegendEntry]:
     colors = label_colors()
     entries = []
@@ -557,7 +566,7 @@ def _legend_entries(
         entries.append(LegendEntry("goal", f"{target} found here" if target else "target found here", GOAL_COLOR))
     drawn_labels = _labels_drawn(spec)
     for name in OBJECT_LABELS:
-        if name in drawn_labels:
+        if name in drawn_labels and (objects or name == target):
             lab = LABEL_IDS[name]
             entries.append(LegendEntry("object", name, tuple(int(c) for c in colors[lab]), lab))  # type: ignore[arg-type]
     if subgoals is None:

@@ -171,11 +171,11 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "eva
     best = max([c["spl"] or 0.0 for r in learned for c in r["curve"]] + [0])
     top_spl = min(1.0, max(0.2, math.ceil(10 * best) / 10))
     max_wall = max([c["wall_s"] or 0.0 for r in learned for c in r["curve"]] + [1.0])
-    wall_in_min = max_wall >= 600
-    scale = 60.0 if wall_in_min else 1.0
+    # seconds up to 10 minutes, minutes up to 3 hours, then hours (a paper-budget run takes days)
+    unit, scale = ("h", 3600.0) if max_wall >= 3 * 3600 else ("min", 60.0) if max_wall >= 600 else ("s", 1.0)
     panels = (
         ("timesteps", "training frames", 1.0, [c["timesteps"] for r in learned for c in r["curve"]]),
-        ("wall_s", "training wall time (" + ("min" if wall_in_min else "s") + ")", scale, [max_wall]),
+        ("wall_s", f"training wall time ({unit})", scale, [max_wall]),
     )
     for p, (x_key, x_title, x_scale, xs) in enumerate(panels):
         x_max = _nice_max(max([x / x_scale for x in xs] + [1e-9]))
@@ -221,7 +221,7 @@ def plot_trajectories(results: Sequence[dict[str, Any]], settings: Settings, pat
     :param path: the PNG to write
     :return: False when none of the four methods was run
     """
-    from hiem_envs.viz import save_png
+    from hiem_envs.viz import env_picture, save_png
 
     by_key = {r["key"]: r for r in results if r.get("trajectory")}
     keys = [k for k in FIGURE_METHODS if k in by_key]
@@ -234,11 +234,10 @@ def plot_trajectories(results: Sequence[dict[str, Any]], settings: Settings, pat
         first = by_key[key]["episodes"][traj["episode"]]
         env.reset(options={"target": first["target"], "start_pose": tuple(traj["poses"][0])})
         poses = [tuple(p) for p in traj["poses"]]
-        # the map's own title names the agent, target, steps, shortest path and outcome
-        panel = env.unwrapped.top_down_map(  # type: ignore[attr-defined]
-            trajectory=poses, subgoals=traj["subgoals"], agent=by_key[key]["label"]
-        )
-        panels.append(panel)
+        # the map's own title names the agent, target, steps, shortest path and outcome; the legends list
+        # the target and the path's sub-goals, not the 36 objects again in every panel
+        picture = env_picture(env, poses, traj["subgoals"], agent=by_key[key]["label"], legend_objects=False)
+        panels.append(picture.image)
     env.close()
     height = max(p.shape[0] for p in panels)
     width = max(p.shape[1] for p in panels)
