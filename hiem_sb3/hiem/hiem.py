@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import zlib
 from collections import deque
 from collections.abc import Iterator
 from typing import Any, ClassVar, NamedTuple, Self
@@ -17,26 +16,27 @@ from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
 from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
-from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.hindsight import hit_masks, scene_task
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
     RANDOM_OPTION_ENDS,
-    appeared_subgoals,
     default_intrinsic_thresholds,
     intrinsic_reward,
-    subgoal_shares,
-    subgoal_thresholds,
-    valid_subgoal_mask,
 )
-from hiem_sb3.hiem.policies import (
-    HIEMPolicy,
-    check_object_search_space,
-    masked_argmax,
-    masked_max,
+from hiem_sb3.hiem import acting
+from hiem_sb3.hiem.acting import HIEMState, OptionHierarchy, OptionRecord
+from hiem_sb3.hiem.losses import (
+    chosen,
+    head_termination_loss,
+    high_level_target,
+    intrinsic_target,
+    termination_loss,
+    termination_weights,
+    weighted_mse,
 )
+from hiem_sb3.hiem.policies import HIEMPolicy, check_object_search_space
 
 TERMINATION_VALUES = ("greedy", "behaviour")
 #: option_end choices: not valid in the last 4 frames (the authors'), not in the current frame (ours before)
@@ -69,123 +69,17 @@ VARIANTS: dict[str, tuple[bool, float | None]] = {
 }
 
 
-class HIEMState(NamedTuple):
-    """The hierarchy carried through ``predict``'s ``state``, one row per env.
+class _BatchValues(NamedTuple):
+    """The networks' values on a batch of ``B`` rows that more than one loss reads."""
 
-    ``subgoal`` is the running sub-goal index (``-1`` before the first choice); decode it with
-    :meth:`HIEM.subgoal_labels`.
-    """
-
-    subgoal: np.ndarray  # (n,) int64
-    option_steps: np.ndarray  # (n,) int64, atomic actions taken in the running option
-    episode_steps: np.ndarray  # (n,) int64
-    seg: np.ndarray  # (n, T, r, r, L) uint8 frame history (channels last)
-    depth: np.ndarray  # (n, T, r, r) uint8
-    visible: np.ndarray  # (n, T, L) bool, label visible in each frame of the history
-
-
-def high_level_target(
-    q_next_target: th.Tensor,
-    q_next_online: th.Tensor,
-    beta_next: th.Tensor,
-    subgoals: th.Tensor,
-    next_valid: th.Tensor,
-    forced_ends: th.Tensor,
-    rewards: th.Tensor,
-    dones: th.Tensor,
-    gamma: float,
-    switch_cost: float = 0.0,
-) -> tuple[th.Tensor, th.Tensor]:
-    """R_1^e = r^e + gamma (1 - done) U(g, sg, s'), shared by Q_h^e and Q_l^e (equations 3-4).
-
-    U = (1 - beta') Q'_h(s', sg) + beta' Q'_h(s', sg*), sg* = argmax over valid sub-goals of the
-    online Q_h(s', .) (double DQN); beta' = term(s', sg), forced to 1 where the option ended
-    anyway or sg is no longer valid in s'. ``switch_cost`` (a deliberation cost, Harb et al. 2017)
-    is charged where the termination head chose to switch: U -= beta' * switch_cost there.
-
-    :param q_next_target: target-network Q_h(s', .), ``(B, G)``
-    :param q_next_online: online Q_h(s', .), ``(B, G)``
-    :param beta_next: termination probability of each sub-goal in s', ``(B, G)``
-    :param subgoals: running sub-goal, ``(B,)``
-    :param next_valid: valid sub-goals in s', ``(B, G)`` bool
-    :param forced_ends: 1 where the option ended at s' regardless of the termination head
-    :param rewards: extrinsic rewards ``(B,)``
-    :param dones: episode terminated ``(B,)``
-    :param gamma: discount
-    :param switch_cost: value lost by a switch the termination head decides (0: the paper's)
-    :return: the target R ``(B,)`` and U ``(B,)``
-    """
-    sg = subgoals.long().unsqueeze(1)
-    beta = beta_next.gather(1, sg).squeeze(1)
-    still_valid = next_valid.gather(1, sg).squeeze(1)
-    chosen = still_valid & (forced_ends < 0.5)
-    beta = th.where(chosen, beta, th.ones_like(beta))
-    best = masked_argmax(q_next_online, next_valid).unsqueeze(1)
-    u = (1.0 - beta) * q_next_target.gather(1, sg).squeeze(1) + beta * q_next_target.gather(1, best).squeeze(1)
-    u = u - switch_cost * beta * chosen.to(u.dtype)
-    return rewards + gamma * (1.0 - dones) * u, u
-
-
-def head_termination_loss(
-    beta: th.Tensor,
-    q: th.Tensor,
-    subgoals: th.Tensor,
-    valid: th.Tensor,
-    weights: th.Tensor,
-    margin: float,
-) -> th.Tensor:
-    """The authors' termination loss, taken at s with the sub-goals valid at s.
-
-    With f = Q_h(s, sg) - max over valid sg' of Q_h(s, sg') + xi (no gradient): beta * f where
-    f >= 0 (continuing is worth it: push beta down), else (1 - beta) * (-f) (push beta up),
-    averaged over the rows with weight 1.
-
-    :param beta: termination probabilities at s with gradient, ``(B, G)``
-    :param q: online Q_h(s, .), ``(B, G)`` (detached here)
-    :param subgoals: running sub-goal, ``(B,)``
-    :param valid: valid sub-goals in s, ``(B, G)``
-    :param weights: 1 for the rows that count
-    :param margin: xi
-    """
-    sg = subgoals.long().unsqueeze(1)
-    q = q.detach()
-    f = q.gather(1, sg).squeeze(1) - masked_max(q, valid) + margin
-    b = beta.gather(1, sg).squeeze(1)
-    loss = th.where(f >= 0, b * f, (1.0 - b) * (-f))
-    return (loss * weights).sum() / weights.sum().clamp(min=1.0)
-
-
-def termination_loss(
-    beta_next: th.Tensor,
-    q_next: th.Tensor,
-    subgoals: th.Tensor,
-    next_valid: th.Tensor,
-    weights: th.Tensor,
-    margin: float,
-    epsilon: float = 0.0,
-) -> th.Tensor:
-    """Termination objective (equation 5): beta(s', sg) * (Q_h(s', sg) - V(s') + xi), averaged.
-
-    V(s') = (1 - epsilon) max + epsilon mean over the valid sub-goals: the value of the
-    epsilon-greedy high level (epsilon 0: the greedy one, the paper's). Gradients flow only through
-    beta: where continuing is worth more than switching (advantage + xi > 0) beta is pushed down.
-
-    :param beta_next: termination probabilities in s' with gradient, ``(B, G)``
-    :param q_next: online Q_h(s', .), ``(B, G)`` (detached here)
-    :param subgoals: running sub-goal, ``(B,)``
-    :param next_valid: valid sub-goals in s', ``(B, G)``
-    :param weights: 1 where the termination head decides (option not ended anyway, episode on)
-    :param margin: xi, a small cost of switching (0.005 in the paper)
-    :param epsilon: exploration rate of the high level whose value V is
-    """
-    sg = subgoals.long().unsqueeze(1)
-    q_next = q_next.detach()
-    valid = next_valid.float()
-    mean = (q_next * valid).sum(1) / valid.sum(1).clamp(min=1.0)
-    value = (1.0 - epsilon) * masked_max(q_next, next_valid) + epsilon * mean
-    advantage = q_next.gather(1, sg).squeeze(1) - value + margin
-    beta = beta_next.gather(1, sg).squeeze(1)
-    return (beta * advantage * weights).sum() / weights.sum().clamp(min=1.0)
+    features: th.Tensor  # (2B, F) the online high level's features at s, then at s'
+    q: th.Tensor  # (B, G) online Q_h^e(s, .)
+    q_next: th.Tensor  # (B, G) online Q_h^e(s', .)
+    beta_next: th.Tensor  # (B, G) online termination at s', with gradient (zeros without termination)
+    q_next_target: th.Tensor  # (B, G) target Q_h^e(s', .)
+    beta_next_target: th.Tensor  # (B, G) target termination at s'
+    channel: th.Tensor  # the running sub-goal's channel of s
+    next_channel: th.Tensor  # of s'
 
 
 class HIEM(ObjectSearchOffPolicyAlgorithm):
@@ -600,66 +494,56 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         done = min(episodes / max(self.exploration_decay_episodes, 1), 1.0)
         return self.exploration_initial_eps + done * (self.exploration_final_eps - self.exploration_initial_eps)
 
-    # --------------------------------------------------------------- observations
+    # ------------------------------------------------------------------- acting
     def initial_state(self, n_envs: int = 1) -> HIEMState:
-        """An empty hierarchy state for ``n_envs`` envs (``predict`` makes one when ``state=None``)."""
-        t, r, n_labels = self.history, self.resolution, self.n_labels
-        return HIEMState(
-            subgoal=np.full(n_envs, -1, dtype=np.int64),
-            option_steps=np.zeros(n_envs, dtype=np.int64),
-            episode_steps=np.zeros(n_envs, dtype=np.int64),
-            seg=np.zeros((n_envs, t, r, r, n_labels), dtype=np.uint8),
-            depth=np.zeros((n_envs, t, r, r), dtype=np.uint8),
-            visible=np.zeros((n_envs, t, n_labels), dtype=bool),
-        )
+        """An empty hierarchy state for ``n_envs`` envs (``predict`` makes one when ``state=None``).
+
+        :param n_envs: number of envs
+        """
+        return acting.initial_state(n_envs, self.history, self.resolution, self.n_labels)
 
     @staticmethod
     def _push(state: HIEMState, frame: HIEMFrame, visible: np.ndarray, starts: np.ndarray) -> HIEMState:
         # Roll the history by one frame; an episode's first frame fills the whole history.
-        return HIEMState(*push_frame(state, frame, visible, starts))
+        return acting.push(state, frame, visible, starts)
+
+    def _hierarchy(self) -> OptionHierarchy:
+        """The acting hierarchy with this model's networks and current option rules."""
+        return OptionHierarchy(
+            policy=self.policy,
+            device=self.device,
+            subgoal_label_ids=self.subgoal_label_ids,
+            random_subgoal=self.random_subgoal,
+            intrinsic_threshold=self.intrinsic_threshold,
+            n_labels=self.n_labels,
+            option_end=self.option_end,
+            random_option_end=self.random_option_end,
+            max_option_steps=self.max_option_steps,
+            exclude_reached=self.exclude_reached,
+            use_termination=self.use_termination,
+        )
 
     def _valid_mask(self, visible: np.ndarray, shares: np.ndarray) -> np.ndarray:
-        """Valid sub-goals: visible in the frame history (+ "random"), less the reached ones if
-        ``exclude_reached``.
+        """Valid sub-goals (:meth:`OptionHierarchy.valid_mask <hiem_sb3.hiem.acting.OptionHierarchy.valid_mask>`).
 
         :param visible: ``(n, T, L)`` labels visible in each frame of the history
         :param shares: ``(n, L)`` label shares of the current (last) frame
         """
-        valid = valid_subgoal_mask(visible, self.subgoal_label_ids)
-        if self.exclude_reached:
-            ids = np.asarray(self.subgoal_label_ids, dtype=np.int64)
-            threshold = np.broadcast_to(np.asarray(self.intrinsic_threshold, dtype=np.float32), (self.n_labels,))
-            valid[:, :-1] &= shares[:, ids] < threshold[ids]
-        return valid
+        return self._hierarchy().valid_mask(visible, shares)
 
     def _forced_end(
         self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray, visible: np.ndarray | None = None
     ) -> tuple[np.ndarray, ...]:
-        """Option ends not decided by the termination head: reached, lost (``option_end``), too long,
-        and under ``random_option_end="new_sight"`` a "random" option seeing a sub-goal appear.
+        """Option ends not decided by the termination head: reached, lost, ended
+        (:meth:`OptionHierarchy.forced_end <hiem_sb3.hiem.acting.OptionHierarchy.forced_end>`).
 
         :param shares: label shares of the current frame ``(n, L)``
         :param subgoal: running sub-goal per env
         :param option_steps: atomic actions taken in the running option
-        :param visible: labels visible in each frame of the history ending with the current one
-            ``(n, T, L)``; with ``option_end="invalid"`` a sub-goal is lost when it is in none of them
+        :param visible: labels visible in each frame of the history ending with the current one ``(n, T, L)``
         """
-        is_object = (subgoal >= 0) & (subgoal != self.random_subgoal)
-        share = subgoal_shares(shares, np.maximum(subgoal, 0), self.subgoal_label_ids)
-        reached = is_object & (share >= subgoal_thresholds(self.intrinsic_threshold, subgoal, self.subgoal_label_ids))
-        if self.option_end == "invalid" and visible is not None:
-            ids = np.asarray(self.subgoal_label_ids, dtype=np.int64)
-            labels = ids[np.clip(subgoal, 0, len(ids) - 1)]
-            seen = np.asarray(np.asarray(visible, dtype=bool).any(axis=1))[np.arange(len(subgoal)), labels]
-            lost = is_object & ~seen
-        else:
-            lost = is_object & (share <= 0.0)
-        ended = reached | lost | ((subgoal >= 0) & (option_steps >= self.max_option_steps))
-        if self.random_option_end == "new_sight" and visible is not None:
-            ended |= (subgoal == self.random_subgoal) & appeared_subgoals(visible, self.subgoal_label_ids)
-        return reached, lost, ended
+        return self._hierarchy().forced_end(shares, subgoal, option_steps, visible)
 
-    # ------------------------------------------------------------------- acting
     def _hierarchy_step(
         self,
         obs: dict[str, np.ndarray],
@@ -672,90 +556,18 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         high_epsilon: float | None = None,
         proxy_epsilon: float | None = None,
     ) -> tuple[np.ndarray, HIEMState]:
-        """One atomic action per env: end/choose options at s_t, then act with the low level.
+        """One atomic action per env (:meth:`OptionHierarchy.step <hiem_sb3.hiem.acting.OptionHierarchy.step>`).
 
         ``epsilon`` explores the extrinsic low level, ``high_epsilon`` / ``proxy_epsilon`` (None:
-        ``epsilon``) the high level and the proxy.
+        ``epsilon``) the high level and the proxy; ``record`` counts the options that end and the
+        sub-goals chosen for the rollout logs.
         """
-        high_epsilon = epsilon if high_epsilon is None else high_epsilon
         frame, shares = self._frame(obs)
-        n = shares.shape[0]
-        state = self._push(state, frame, shares > 0, np.asarray(episode_start, dtype=bool))
-        subgoal, option_steps = state.subgoal, state.option_steps
-        valid = self._valid_mask(state.visible, shares)
-        self._last_valid = valid
-        running = subgoal >= 0
-        reached, _, forced = self._forced_end(shares, subgoal, option_steps, state.visible)
-        ended = running & forced
-        seg, depth = self._as_tensors(state.seg, state.depth)
-        target = th.as_tensor(frame.target, device=self.device)
-
-        need_high = (~running | ended).any() or (self.use_termination and running.any())
-        if need_high:
-            with th.no_grad():
-                q_high, beta = self.policy.high(seg, depth, target)
-            if self.use_termination:
-                beta_sg = beta[th.arange(n), th.as_tensor(np.maximum(subgoal, 0))].cpu().numpy()
-                fire = beta_sg > 0.5 if deterministic else np.random.rand(n) < beta_sg
-                ended |= running & ~forced & fire
-            if record:
-                for i in np.flatnonzero(ended):
-                    self._option_lengths.append(int(option_steps[i]))
-                    self._option_successes.append(bool(reached[i]))
-            choose = ~running | ended
-            greedy = masked_argmax(q_high, th.as_tensor(valid, device=self.device)).cpu().numpy()
-            explore = np.random.rand(n) < (0.0 if deterministic else high_epsilon)
-            for i in np.flatnonzero(choose):
-                subgoal[i] = np.random.choice(np.flatnonzero(valid[i])) if explore[i] else greedy[i]
-            option_steps[choose] = 0
-            if record:
-                np.add.at(self._subgoal_counts, subgoal[choose], 1)
-
-        actions = self._low_level_actions(state, seg, depth, target, deterministic, epsilon, alpha, proxy_epsilon)
-        option_steps += 1
-        state.episode_steps[:] += 1
+        stats = OptionRecord(self._option_lengths, self._option_successes, self._subgoal_counts) if record else None
+        actions, state, self._last_valid = self._hierarchy().step(
+            frame, shares, state, episode_start, deterministic, epsilon, alpha, stats, high_epsilon, proxy_epsilon
+        )
         return actions, state
-
-    def _low_level_actions(
-        self,
-        state: HIEMState,
-        seg: th.Tensor,
-        depth: th.Tensor,
-        target: th.Tensor,
-        deterministic: bool,
-        epsilon: float,
-        alpha: float,
-        proxy_epsilon: float | None = None,
-    ) -> np.ndarray:
-        n, n_actions = len(state.subgoal), self.policy.n_actions
-        subgoal = th.as_tensor(state.subgoal, device=self.device)
-        if deterministic:
-            use_proxy = np.full(n, alpha > 0.5)
-            explore = np.zeros(n, dtype=bool)
-        else:
-            use_proxy = np.random.rand(n) < alpha
-            rate = np.where(use_proxy, epsilon if proxy_epsilon is None else proxy_epsilon, epsilon)
-            explore = np.random.rand(n) < rate
-        is_random = state.subgoal == self.random_subgoal
-        actions = np.random.randint(n_actions, size=n)
-        channel = self.policy.subgoal_channel(seg, subgoal)
-        with th.no_grad():
-            proxy_rows = np.flatnonzero(use_proxy & ~explore & ~is_random)
-            if proxy_rows.size:
-                rows = th.as_tensor(proxy_rows)
-                q = self.policy.proxy(channel[rows], depth[rows])
-                actions[proxy_rows] = q.argmax(dim=1).cpu().numpy()
-            low_rows = np.flatnonzero(~use_proxy & ~explore & ~is_random)
-            if low_rows.size:
-                rows = th.as_tensor(low_rows)
-                q = self.policy.low(channel[rows], depth[rows], target[rows])
-                actions[low_rows] = q.argmax(dim=1).cpu().numpy()
-        if deterministic:
-            # the "random" sub-goal stays random, but reproducibly so for a given state
-            for i in np.flatnonzero(is_random):
-                key = int(zlib.crc32(state.seg[i].tobytes())) ^ int(state.episode_steps[i])
-                actions[i] = np.random.default_rng(key).integers(n_actions)
-        return actions
 
     def predict(  # type: ignore[override]
         self,
@@ -1032,10 +844,43 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     def compute_losses(self, data: Any) -> dict[str, th.Tensor]:
         """The four losses of equations (3)-(6) on a batch (:class:`HIEMReplayBufferSamples`).
 
-        A frozen proxy (:meth:`init_from` with ``freeze``) gets no ``"proxy_loss"``: it is not computed.
+        The networks are evaluated here; the equations are :mod:`hiem_sb3.hiem.losses`'. A frozen
+        proxy (:meth:`init_from` with ``freeze``) gets no ``"proxy_loss"``: it is not computed.
         """
+        values = self._batch_values(data)
+        if self.use_termination and self.beta_next_from == "target":
+            beta_u = values.beta_next_target
+        else:  # without termination beta' is 0: the zeros of beta_next
+            beta_u = values.beta_next.detach()
+        with th.no_grad():
+            target_r, _ = high_level_target(
+                values.q_next_target,
+                values.q_next.detach(),
+                beta_u,
+                data.subgoals,
+                data.next_valid,
+                data.forced_ends,
+                data.extrinsic_rewards,
+                data.dones,
+                self.gamma,
+                self.deliberation_cost if self.use_termination else 0.0,
+            )
+            if self.return_lower_bound:
+                target_r = th.maximum(target_r, data.returns)
+        is_object = (data.subgoals != self.random_subgoal).float()
+        losses = {
+            "high_loss": F.mse_loss(chosen(values.q, data.subgoals), target_r),
+            "termination_loss": self._termination_loss(data, values),
+            "low_loss": self._low_loss(data, values, target_r, is_object),
+        }
+        if not any(p.requires_grad for p in self.policy.proxy.parameters()):
+            return losses  # a frozen proxy (staged training): nothing to compute
+        losses["proxy_loss"] = self._proxy_loss(data, values, is_object)
+        return losses
+
+    def _batch_values(self, data: Any) -> _BatchValues:
+        """The high level's values on a batch, and the sub-goal channels of s and s'."""
         policy, batch = self.policy, data.subgoals.shape[0]
-        zero = th.zeros((), device=self.device)
         both = shared_history(data.seg, data.next_seg)
         if both is not None:  # the buffer's s and s' share T - 1 frames: reduce each frame once
             maps = policy.high.reduce_maps(both)
@@ -1059,74 +904,48 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             q_next_target, beta_next_target = policy.high_target.heads(
                 policy.high_target.fuse(maps_target, data.next_depth, data.target)
             )
-        if not self.use_termination:
-            beta_next = beta_u = th.zeros_like(q_next)
-        else:
+        if self.use_termination:
             beta_next = policy.high.termination(features[batch:])  # online, with gradient ("trunk")
-            beta_u = beta_next_target if self.beta_next_from == "target" else beta_next.detach()
-        with th.no_grad():
-            target_r, _ = high_level_target(
-                q_next_target,
-                q_next.detach(),
-                beta_u,
-                data.subgoals,
-                data.next_valid,
-                data.forced_ends,
-                data.extrinsic_rewards,
-                data.dones,
-                self.gamma,
-                self.deliberation_cost if self.use_termination else 0.0,
-            )
-            if self.return_lower_bound:
-                target_r = th.maximum(target_r, data.returns)
-        sg = data.subgoals.unsqueeze(1)
-        losses = {"high_loss": F.mse_loss(q.gather(1, sg).squeeze(1), target_r)}
-        if self.use_termination and self.termination_update == "head":
+        else:
+            beta_next = th.zeros_like(q_next)
+        return _BatchValues(features, q, q_next, beta_next, q_next_target, beta_next_target, channel, next_channel)
+
+    def _termination_loss(self, data: Any, values: _BatchValues) -> th.Tensor:
+        """Equation 5 at s' (``termination_update="trunk"``) or the authors' head loss at s."""
+        if not self.use_termination:
+            return th.zeros((), device=self.device)
+        margin = self.termination_margin + self.deliberation_cost
+        if self.termination_update == "head":
             # the authors': the termination layer alone learns, from the trunk's features at s
-            beta_s = policy.high.termination(features[:batch].detach())
-            losses["termination_loss"] = head_termination_loss(
-                beta_s,
-                q,
-                data.subgoals,
-                data.valid,
-                data.valid.gather(1, sg).squeeze(1).float(),
-                self.termination_margin + self.deliberation_cost,
-            )
-        elif self.use_termination:
-            weights = (1.0 - data.dones) * (1.0 - data.forced_ends) * data.next_valid.gather(1, sg).squeeze(1).float()
-            losses["termination_loss"] = termination_loss(
-                beta_next,
-                q_next,
-                data.subgoals,
-                data.next_valid,
-                weights,
-                self.termination_margin + self.deliberation_cost,
-                self.exploration_rate if self.termination_value == "behaviour" else 0.0,
-            )
-        else:
-            losses["termination_loss"] = zero
-        actions = data.actions.unsqueeze(1)
-        is_object = (data.subgoals != self.random_subgoal).float()
-        if self.trains_low:
-            q_low = policy.low(channel, data.depth, data.target).gather(1, actions).squeeze(1)
-            if self.low_random_rows:
-                losses["low_loss"] = F.mse_loss(q_low, target_r)
-            else:  # the "random" sub-goal never acts with Q_l^e
-                losses["low_loss"] = ((q_low - target_r) ** 2 * is_object).sum() / is_object.sum().clamp(min=1.0)
-        else:
-            losses["low_loss"] = zero
-        if not any(p.requires_grad for p in policy.proxy.parameters()):
-            return losses  # a frozen proxy (staged training): nothing to compute
-        if self.trains_proxy and is_object.sum() > 0:
-            with th.no_grad():
-                best = policy.proxy(next_channel, data.next_depth).argmax(dim=1, keepdim=True)
-                q_next_proxy = policy.proxy_target(next_channel, data.next_depth).gather(1, best).squeeze(1)
-                target_i = data.intrinsic_rewards + self.gamma * (1.0 - data.proxy_dones) * q_next_proxy
-            q_proxy = policy.proxy(channel, data.depth).gather(1, actions).squeeze(1)
-            losses["proxy_loss"] = ((q_proxy - target_i) ** 2 * is_object).sum() / is_object.sum()
-        else:
-            losses["proxy_loss"] = zero
-        return losses
+            beta_s = self.policy.high.termination(values.features[: len(values.q)].detach())
+            weights = chosen(data.valid, data.subgoals).float()
+            return head_termination_loss(beta_s, values.q, data.subgoals, data.valid, weights, margin)
+        weights = termination_weights(data.dones, data.forced_ends, chosen(data.next_valid, data.subgoals))
+        epsilon = self.exploration_rate if self.termination_value == "behaviour" else 0.0
+        return termination_loss(
+            values.beta_next, values.q_next, data.subgoals, data.next_valid, weights, margin, epsilon
+        )
+
+    def _low_loss(self, data: Any, values: _BatchValues, target_r: th.Tensor, is_object: th.Tensor) -> th.Tensor:
+        """Q_l^e's loss towards the extrinsic target R (equation 4)."""
+        if not self.trains_low:
+            return th.zeros((), device=self.device)
+        q_low = chosen(self.policy.low(values.channel, data.depth, data.target), data.actions)
+        if self.low_random_rows:
+            return F.mse_loss(q_low, target_r)
+        return weighted_mse(q_low, target_r, is_object)  # the "random" sub-goal never acts with Q_l^e
+
+    def _proxy_loss(self, data: Any, values: _BatchValues, is_object: th.Tensor) -> th.Tensor:
+        """Q_l^i's double-DQN loss on intrinsic reward (equation 6), over the object sub-goals' rows."""
+        policy = self.policy
+        if not (self.trains_proxy and is_object.sum() > 0):
+            return th.zeros((), device=self.device)
+        with th.no_grad():
+            best = policy.proxy(values.next_channel, data.next_depth).argmax(dim=1)
+            q_next = chosen(policy.proxy_target(values.next_channel, data.next_depth), best)
+            target_i = intrinsic_target(data.intrinsic_rewards, data.proxy_dones, q_next, self.gamma)
+        q_proxy = chosen(policy.proxy(values.channel, data.depth), data.actions)
+        return weighted_mse(q_proxy, target_i, is_object)
 
     # --------------------------------------------------------------- save / load
     def _excluded_save_params(self) -> list[str]:

@@ -1,0 +1,272 @@
+"""HIEM's acting hierarchy: the option state machine shared by rollouts and ``predict``.
+
+At each step and in each env the running option may end on its own (sub-goal reached or lost,
+too long, a "random" option seeing a sub-goal appear: :meth:`OptionHierarchy.forced_end`) or by
+the termination head; where none runs, the high level picks a valid sub-goal
+(:meth:`OptionHierarchy.valid_mask`) epsilon-greedily; the low level then acts with the proxy
+Q_l^i (probability alpha) or the extrinsic Q_l^e, and uniformly at random for the "random"
+sub-goal (:meth:`OptionHierarchy.low_level_actions`).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+
+from hiem_sb3.common.buffers import HIEMFrame, unit_float
+from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.subgoals import appeared_subgoals, subgoal_shares, subgoal_thresholds, valid_subgoal_mask
+from hiem_sb3.hiem.policies import HIEMPolicy, masked_argmax
+
+
+class HIEMState(NamedTuple):
+    """The hierarchy carried through ``predict``'s ``state``, one row per env.
+
+    ``subgoal`` is the running sub-goal index (``-1`` before the first choice); decode it with
+    :meth:`HIEM.subgoal_labels`.
+    """
+
+    subgoal: np.ndarray  # (n,) int64
+    option_steps: np.ndarray  # (n,) int64, atomic actions taken in the running option
+    episode_steps: np.ndarray  # (n,) int64
+    seg: np.ndarray  # (n, T, r, r, L) uint8 frame history (channels last)
+    depth: np.ndarray  # (n, T, r, r) uint8
+    visible: np.ndarray  # (n, T, L) bool, label visible in each frame of the history
+
+
+class OptionRecord(NamedTuple):
+    """Where a training step records the options that end and the sub-goals chosen (for the logs)."""
+
+    option_lengths: deque[int]  # atomic actions of each option that ended
+    option_successes: deque[bool]  # whether it reached its sub-goal
+    subgoal_counts: np.ndarray  # (G,) int64, incremented per sub-goal chosen
+
+
+def initial_state(n_envs: int, history: int, resolution: int, n_labels: int) -> HIEMState:
+    """An empty hierarchy state: no sub-goal yet (-1), an all-zero frame history.
+
+    :param n_envs: number of envs
+    :param history: frames in the history
+    :param resolution: side of the downsampled maps
+    :param n_labels: segmentation labels
+    """
+    t, r = history, resolution
+    return HIEMState(
+        subgoal=np.full(n_envs, -1, dtype=np.int64),
+        option_steps=np.zeros(n_envs, dtype=np.int64),
+        episode_steps=np.zeros(n_envs, dtype=np.int64),
+        seg=np.zeros((n_envs, t, r, r, n_labels), dtype=np.uint8),
+        depth=np.zeros((n_envs, t, r, r), dtype=np.uint8),
+        visible=np.zeros((n_envs, t, n_labels), dtype=bool),
+    )
+
+
+def push(state: HIEMState, frame: HIEMFrame, visible: np.ndarray, starts: np.ndarray) -> HIEMState:
+    """Roll the history by one frame; an episode's first frame fills the whole history.
+
+    :param state: the state before the frame
+    :param frame: the new downsampled frame per env
+    :param visible: ``(n, L)`` labels visible in it
+    :param starts: per env, whether the frame starts an episode
+    """
+    return HIEMState(*push_frame(state, frame, visible, starts))
+
+
+@dataclass(frozen=True, eq=False)
+class OptionHierarchy:
+    """The acting hierarchy of one HIEM model: its networks and its option rules.
+
+    :param policy: the networks (``high``, ``low``, ``proxy``)
+    :param device: torch device of the networks
+    :param subgoal_label_ids: label id of each object sub-goal
+    :param random_subgoal: index of the backup "random" sub-goal
+    :param intrinsic_threshold: share of the image at which a sub-goal is reached, one or per label
+    :param n_labels: segmentation labels
+    :param option_end: "invalid" (a sub-goal in none of the history's frames is lost) or "lost"
+        (not in the current frame)
+    :param random_option_end: "new_sight" (the "random" option also ends when a sub-goal comes
+        into view) or "steps"
+    :param max_option_steps: atomic actions after which an option ends
+    :param exclude_reached: sub-goals reached in the current frame are not valid choices
+    :param use_termination: the termination head may end options
+    """
+
+    policy: HIEMPolicy
+    device: th.device
+    subgoal_label_ids: Sequence[int]
+    random_subgoal: int
+    intrinsic_threshold: float | np.ndarray
+    n_labels: int
+    option_end: str
+    random_option_end: str
+    max_option_steps: int
+    exclude_reached: bool
+    use_termination: bool
+
+    def valid_mask(self, visible: np.ndarray, shares: np.ndarray) -> np.ndarray:
+        """Valid sub-goals: visible in the frame history (+ "random"), less the reached ones if
+        ``exclude_reached``.
+
+        :param visible: ``(n, T, L)`` labels visible in each frame of the history
+        :param shares: ``(n, L)`` label shares of the current (last) frame
+        """
+        valid = valid_subgoal_mask(visible, self.subgoal_label_ids)
+        if self.exclude_reached:
+            ids = np.asarray(self.subgoal_label_ids, dtype=np.int64)
+            threshold = np.broadcast_to(np.asarray(self.intrinsic_threshold, dtype=np.float32), (self.n_labels,))
+            valid[:, :-1] &= shares[:, ids] < threshold[ids]
+        return valid
+
+    def forced_end(
+        self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray, visible: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Option ends not decided by the termination head: reached, lost (``option_end``), too long,
+        and under ``random_option_end="new_sight"`` a "random" option seeing a sub-goal appear.
+
+        :param shares: label shares of the current frame ``(n, L)``
+        :param subgoal: running sub-goal per env
+        :param option_steps: atomic actions taken in the running option
+        :param visible: labels visible in each frame of the history ending with the current one
+            ``(n, T, L)``; with ``option_end="invalid"`` a sub-goal is lost when it is in none of them
+        :return: per env, whether the sub-goal is reached, lost, and whether the option ended
+        """
+        is_object = (subgoal >= 0) & (subgoal != self.random_subgoal)
+        share = subgoal_shares(shares, np.maximum(subgoal, 0), self.subgoal_label_ids)
+        reached = is_object & (share >= subgoal_thresholds(self.intrinsic_threshold, subgoal, self.subgoal_label_ids))
+        if self.option_end == "invalid" and visible is not None:
+            ids = np.asarray(self.subgoal_label_ids, dtype=np.int64)
+            labels = ids[np.clip(subgoal, 0, len(ids) - 1)]
+            seen = np.asarray(np.asarray(visible, dtype=bool).any(axis=1))[np.arange(len(subgoal)), labels]
+            lost = is_object & ~seen
+        else:
+            lost = is_object & (share <= 0.0)
+        ended = reached | lost | ((subgoal >= 0) & (option_steps >= self.max_option_steps))
+        if self.random_option_end == "new_sight" and visible is not None:
+            ended |= (subgoal == self.random_subgoal) & appeared_subgoals(visible, self.subgoal_label_ids)
+        return reached, lost, ended
+
+    def step(
+        self,
+        frame: HIEMFrame,
+        shares: np.ndarray,
+        state: HIEMState,
+        episode_start: np.ndarray,
+        deterministic: bool,
+        epsilon: float,
+        alpha: float,
+        record: OptionRecord | None = None,
+        high_epsilon: float | None = None,
+        proxy_epsilon: float | None = None,
+    ) -> tuple[np.ndarray, HIEMState, np.ndarray]:
+        """One atomic action per env: end/choose options at s_t, then act with the low level.
+
+        :param frame: the downsampled observation s_t per env
+        :param shares: ``(n, L)`` its full-resolution label shares
+        :param state: the hierarchy before s_t (its arrays are updated in place)
+        :param episode_start: per env, whether s_t starts an episode
+        :param deterministic: greedy at both levels, the termination firing above 0.5
+        :param epsilon: exploration rate of the extrinsic low level
+        :param alpha: probability of acting with the proxy
+        :param record: where to count the options that end and the sub-goals chosen (None: nowhere)
+        :param high_epsilon: exploration rate of the high level (None: ``epsilon``)
+        :param proxy_epsilon: exploration rate of the proxy (None: ``epsilon``)
+        :return: the actions, the new state, and the valid sub-goals at s_t ``(n, G)``
+        """
+        high_epsilon = epsilon if high_epsilon is None else high_epsilon
+        n = shares.shape[0]
+        state = push(state, frame, shares > 0, np.asarray(episode_start, dtype=bool))
+        subgoal, option_steps = state.subgoal, state.option_steps
+        valid = self.valid_mask(state.visible, shares)
+        running = subgoal >= 0
+        reached, _, forced = self.forced_end(shares, subgoal, option_steps, state.visible)
+        ended = running & forced
+        seg, depth = unit_float(state.seg, self.device), unit_float(state.depth, self.device)
+        target = th.as_tensor(frame.target, device=self.device)
+
+        need_high = (~running | ended).any() or (self.use_termination and running.any())
+        if need_high:
+            with th.no_grad():
+                q_high, beta = self.policy.high(seg, depth, target)
+            if self.use_termination:
+                beta_sg = beta[th.arange(n), th.as_tensor(np.maximum(subgoal, 0))].cpu().numpy()
+                fire = beta_sg > 0.5 if deterministic else np.random.rand(n) < beta_sg
+                ended |= running & ~forced & fire
+            if record is not None:
+                for i in np.flatnonzero(ended):
+                    record.option_lengths.append(int(option_steps[i]))
+                    record.option_successes.append(bool(reached[i]))
+            choose = ~running | ended
+            greedy = masked_argmax(q_high, th.as_tensor(valid, device=self.device)).cpu().numpy()
+            explore = np.random.rand(n) < (0.0 if deterministic else high_epsilon)
+            for i in np.flatnonzero(choose):
+                subgoal[i] = np.random.choice(np.flatnonzero(valid[i])) if explore[i] else greedy[i]
+            option_steps[choose] = 0
+            if record is not None:
+                np.add.at(record.subgoal_counts, subgoal[choose], 1)
+
+        actions = self.low_level_actions(state, seg, depth, target, deterministic, epsilon, alpha, proxy_epsilon)
+        option_steps += 1
+        state.episode_steps[:] += 1
+        return actions, state, valid
+
+    def low_level_actions(
+        self,
+        state: HIEMState,
+        seg: th.Tensor,
+        depth: th.Tensor,
+        target: th.Tensor,
+        deterministic: bool,
+        epsilon: float,
+        alpha: float,
+        proxy_epsilon: float | None = None,
+    ) -> np.ndarray:
+        """The low level's atomic action per env for its running sub-goal.
+
+        :param state: the hierarchy, sub-goals chosen
+        :param seg: its frame history as floats in [0, 1]
+        :param depth: its depth history as floats in [0, 1]
+        :param target: the target label per env
+        :param deterministic: greedy, with the proxy where alpha > 0.5; the "random" sub-goal acts
+            at random but reproducibly for a given state
+        :param epsilon: exploration rate of the extrinsic low level
+        :param alpha: probability of acting with the proxy
+        :param proxy_epsilon: exploration rate of the proxy (None: ``epsilon``)
+        """
+        n, n_actions = len(state.subgoal), self.policy.n_actions
+        subgoal = th.as_tensor(state.subgoal, device=self.device)
+        if deterministic:
+            use_proxy = np.full(n, alpha > 0.5)
+            explore = np.zeros(n, dtype=bool)
+        else:
+            use_proxy = np.random.rand(n) < alpha
+            rate = np.where(use_proxy, epsilon if proxy_epsilon is None else proxy_epsilon, epsilon)
+            explore = np.random.rand(n) < rate
+        is_random = state.subgoal == self.random_subgoal
+        actions = np.random.randint(n_actions, size=n)
+        channel = self.policy.subgoal_channel(seg, subgoal)
+        with th.no_grad():
+            proxy_rows = np.flatnonzero(use_proxy & ~explore & ~is_random)
+            if proxy_rows.size:
+                rows = th.as_tensor(proxy_rows)
+                q = self.policy.proxy(channel[rows], depth[rows])
+                actions[proxy_rows] = q.argmax(dim=1).cpu().numpy()
+            low_rows = np.flatnonzero(~use_proxy & ~explore & ~is_random)
+            if low_rows.size:
+                rows = th.as_tensor(low_rows)
+                q = self.policy.low(channel[rows], depth[rows], target[rows])
+                actions[low_rows] = q.argmax(dim=1).cpu().numpy()
+        if deterministic:
+            # the "random" sub-goal stays random, but reproducibly so for a given state
+            for i in np.flatnonzero(is_random):
+                key = int(zlib.crc32(state.seg[i].tobytes())) ^ int(state.episode_steps[i])
+                actions[i] = np.random.default_rng(key).integers(n_actions)
+        return actions
+
+
+__all__ = ["HIEMState", "OptionHierarchy", "OptionRecord", "initial_state", "push"]
