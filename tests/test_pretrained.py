@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
 import hiem_sb3.pretrained as pretrained
-from hiem_sb3 import HIEM, evaluate
+from hiem_sb3 import HIEM, make_episodes, make_vec_env
+from hiem_sb3.reproduce import evaluate_batch
 
 from .conftest import tiny_spec
 
@@ -44,12 +47,36 @@ def test_save_list_and_load_round_trip(monkeypatch, tmp_path):
     env.close()
 
 
+@pytest.fixture(scope="module")
+def greedy_setting():
+    """``env_kwargs`` -> (a 20-env VecEnv of 80-step episodes, the manifests' 100 fixed episodes), built once."""
+    built = {}
+
+    def get(env_kwargs):
+        key = json.dumps(env_kwargs, sort_keys=True)
+        if key not in built:
+            with gym.make("ObjectSearch-v0", **env_kwargs) as env:
+                episodes = make_episodes(env, 100, seed=2021)
+            venv = make_vec_env("ObjectSearch-v0", n_envs=20, env_kwargs={**env_kwargs, "max_episode_steps": 80})
+            built[key] = (venv, episodes)
+        return built[key]
+
+    yield get
+    for venv, _ in built.values():
+        venv.close()
+
+
 @pytest.mark.parametrize("name", pretrained.list_pretrained())
-def test_every_shipped_agent_loads_and_runs(name):
+def test_every_shipped_agent_loads_and_runs(name, greedy_setting):
     info = pretrained.pretrained_info(name)
     assert (pretrained.PRETRAINED_DIR / f"{name}.zip").stat().st_size <= 5 * 2**20
-    env = gym.make("ObjectSearch-v0", **info["env_kwargs"])
-    model = pretrained.load_pretrained(name, env=env)
-    res = evaluate(model, env, n_episodes=2, seed=0, deterministic=False, exploration_rate=0.05)
-    assert 0.0 <= res["success_rate"] <= 1.0
-    env.close()
+    # the manifest's greedy figures are on hiem-reproduce's 100 fixed episodes (seed 2021), which greedy play
+    # on this deterministic env replays exactly. Every shipped agent's greedy successes take at most 68 steps,
+    # so episodes cut at 80 steps keep the same successes at a sixth of the cost
+    assert "seed 2021" in info["results"]["episodes"]
+    venv, episodes = greedy_setting(info["env_kwargs"])
+    model = pretrained.load_pretrained(name, env=venv)
+    res = evaluate_batch(model, venv, episodes, deterministic=True, exploration_rate=None)
+    greedy = info["results"]["greedy"]  # at most one episode of 100 apart (a tie another BLAS may break)
+    assert res["success_rate"] == pytest.approx(greedy["success_rate"], abs=0.011)
+    assert res["spl"] == pytest.approx(greedy["spl"], abs=0.011)
