@@ -11,7 +11,7 @@
   (:func:`servable_resolutions`): the packaged 32-px model serves the default 40-px env.
 
 The packaged ``perception_32.pt`` (60 training scenes; 25 epochs, then 6 more with the AbsRel term, see
-the README) scores on 8 test scenes never seen in training, against the env's ground truth at each side
+docs/environment.md) scores on 8 test scenes never seen in training, against the env's ground truth at each side
 (``benchmarks/perception_accuracy.py --resolution N``): at 32 px mIoU 0.968, pixel accuracy 0.997,
 depth AbsRel 0.094, RMSE 0.19 m; at the default 40 px (resized) mIoU 0.908, pixel accuracy 0.988,
 AbsRel 0.096, RMSE 0.21 m. About 10 % of frames face a wall closer than the floor's first visible

@@ -18,7 +18,7 @@ every env) behind: the same sampling, the same updates, acted on one period late
 reproducible (nothing depends on timing). The learner wraps the batches as tensors (their maps
 arrive scaled to [0, 1]) and does the gradient steps; it never reads the replay buffer. Acting one
 period behind is not free everywhere: with ``train_freq=1`` on 8 studio envs it cost about 0.1 of
-success rate over 3 seeds, while at the authors' cadence on the apartment no cost showed (README).
+success rate over 3 seeds, while at the authors' cadence on the apartment no cost showed (docs/algorithms.md).
 
 The acting process's optimisers and target networks are brought up to date when ``learn`` returns
 (or is interrupted) and before every ``save`` (``get_parameters``). The learner needs ``fork``

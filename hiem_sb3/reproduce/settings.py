@@ -70,10 +70,10 @@ class Recipe:
 
 #: The recipes (``hiem-reproduce --recipe``). "efficient" is HindsightDQN's defaults (n-step returns,
 #: hindsight relabelling over the scene's targets, observed-return lower bounds, gamma 0.95, Adam) at
-#: replay ratio 4, the ladder's best rung (``benchmarks/dqn_ladder.py``, README "A recipe under which RL
-#: learns"); the HIEM-class runs add hindsight relabelling of the extrinsic target and observed-return
+#: replay ratio 4, the ladder's best rung (``benchmarks/dqn_ladder.py``, docs/reproducing.md, "A recipe under
+#: which RL learns"); the HIEM-class runs add hindsight relabelling of the extrinsic target and observed-return
 #: lower bounds to the paper's rules, in HIEM's default sub-goal space (door frames are sub-goals, the "random"
-#: option ends when a sub-goal comes into view: README "Where the hierarchy fails").
+#: option ends when a sub-goal comes into view: docs/reproducing.md, "Where the hierarchy fails").
 RECIPES: dict[str, Recipe] = {
     # the authors' sub-goal space and 25-step "random" options
     "paper": Recipe("paper", hiem_kwargs={"random_option_end": "steps"}, door_frames=False),
