@@ -315,11 +315,15 @@ def test_subproc_vec_env_of_two():
     try:
         obs = vec.reset()
         assert obs["rgb"].shape == (2, 16, 16, 3) and obs["target"].shape == (2,)
-        successes = 0
+        rng = np.random.default_rng(0)
+        successes = np.zeros(2, dtype=int)
         for _ in range(300):
-            obs, rewards, dones, infos = vec.step(np.random.default_rng(0).integers(0, 6, size=2))
-            successes += int(sum(info["is_success"] for info, d in zip(infos, dones, strict=True) if d))
-        assert successes > 0  # random search does find things in a 2 m room
+            obs, rewards, dones, infos = vec.step(rng.integers(0, 6, size=2))
+            found = np.array([info["is_success"] for info in infos])
+            np.testing.assert_array_equal(rewards, found.astype(np.float32))  # reward 1 exactly on success
+            assert not (found & ~dones).any()  # and success ends the episode
+            successes += found
+        assert (successes >= 10).all()  # random search finds things in a 2 m room (33 and 35 times), in each worker
         assert vec.get_attr("success_threshold") == [0.05, 0.05]
     finally:
         vec.close()
