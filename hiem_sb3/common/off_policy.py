@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import inspect
 import io
 import json
 import math
 import os
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -122,6 +123,17 @@ def check_train_freq(owner: str, train_freq: Any) -> None:
         raise ValueError(f"{owner}: train_freq must be an integer >= 1 {also}, got {train_freq!r}")
 
 
+def base_arguments(arguments: Mapping[str, Any]) -> dict[str, Any]:
+    """The keyword arguments of :class:`ObjectSearchOffPolicyAlgorithm` among an algorithm's own.
+
+    :param arguments: the algorithm's constructor arguments by name (its ``locals()`` before it
+        assigns any of them); those the base does not take are left out, and the base's defaults
+        fill in those it lacks
+    :return: the ones to pass to the base, by keyword
+    """
+    return {name: arguments[name] for name in _BASE_ARGUMENTS if name in arguments}
+
+
 def _saved_data(path: str | Path | io.BufferedIOBase) -> dict[str, Any] | None:
     """The JSON ``data`` of a saved model (as SB3's ``load`` finds the file), None where it cannot be read."""
     try:
@@ -144,7 +156,9 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     Both read the ``segmentation``, ``depth`` and ``target`` observations, downsample them to
     per-label maps (:func:`~hiem_sb3.common.frames.make_frame`), keep a frame history in the
     ``state`` that ``predict`` returns, and store frames once in a :class:`HIEMReplayBuffer`.
-    Subclasses build their policy in ``_setup_model`` and then call :meth:`_setup_replay`.
+    Subclasses build their policy in ``_setup_model`` and then call :meth:`_setup_replay`. Each
+    takes these arguments in its own signature, with its own defaults, and hands them on with
+    ``super().__init__(policy, env, **base_arguments(locals()))`` (:func:`base_arguments`).
 
     :param policy: policy class or alias (resolved here: SB3 refuses "CnnPolicy" for Dict spaces)
     :param env: the env (or VecEnv, or its registered id)
@@ -183,23 +197,24 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         self,
         policy: str | type[BasePolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule,
-        buffer_size: int,
-        learning_starts: int,
-        batch_size: int,
-        tau: float,
-        gamma: float,
-        train_freq: int | tuple[int, str],
-        gradient_steps: int,
-        replay_buffer_class: type[ReplayBuffer] | None,
-        replay_buffer_kwargs: dict[str, Any] | None,
-        num_threads: int | None,
-        stats_window_size: int,
-        tensorboard_log: str | None,
-        policy_kwargs: dict[str, Any] | None,
-        verbose: int,
-        seed: int | None,
-        device: th.device | str,
+        *,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 10_000,
+        learning_starts: int = 1_000,
+        batch_size: int = 64,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 4,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        num_threads: int | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
     ) -> None:
         # SB3 checks none of these, and some fail only deep inside learn(): refuse them before anything is built
         owner = type(self).__name__
@@ -477,3 +492,11 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
     # --------------------------------------------------------------- save / load
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_train_state", "_step_cache"]
+
+
+#: the base's keyword-only arguments (all but ``policy`` and ``env``), which :func:`base_arguments` hands on
+_BASE_ARGUMENTS = tuple(
+    name
+    for name, parameter in inspect.signature(ObjectSearchOffPolicyAlgorithm.__init__).parameters.items()
+    if parameter.kind is inspect.Parameter.KEYWORD_ONLY
+)

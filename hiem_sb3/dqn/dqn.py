@@ -17,7 +17,7 @@ from hiem_sb3.common.buffers import HIEMFrame
 from hiem_sb3.common.frames import max_depth_of
 from hiem_sb3.common.hindsight import MAX_TARGETS, hit_masks, scene_task
 from hiem_sb3.common.networks import check_object_search_space
-from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, base_arguments, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.dqn.buffers import HindsightReplayBuffer, HindsightSamples
 from hiem_sb3.dqn.policies import HindsightDQNPolicy
@@ -177,27 +177,7 @@ class HindsightDQN(ObjectSearchOffPolicyAlgorithm):
             check_range("HindsightDQN", name, value, low, high, **kwargs)
         if loss not in ("huber", "mse"):
             raise ValueError(f"HindsightDQN: loss must be 'huber' or 'mse', got {loss!r}")
-        super().__init__(
-            policy,
-            env,
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            replay_buffer_class,
-            replay_buffer_kwargs,
-            num_threads,
-            stats_window_size,
-            tensorboard_log,
-            policy_kwargs,
-            verbose,
-            seed,
-            device,
-        )
+        super().__init__(policy, env, **base_arguments(locals()))
         if getattr(self, "observation_space", None) is not None:
             try:
                 check_object_search_space(self.observation_space)

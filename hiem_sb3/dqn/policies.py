@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from hiem_sb3.common.networks import HighLevelNetwork, check_object_search_space
+from hiem_sb3.common.networks import HighLevelNetwork
+from hiem_sb3.common.policies import ObjectSearchPolicy
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
 
 
@@ -53,7 +53,7 @@ class QNetwork(nn.Module):
         return q
 
 
-class HindsightDQNPolicy(BasePolicy):
+class HindsightDQNPolicy(ObjectSearchPolicy):
     """The Q network and its target copy, with one optimiser.
 
     Inputs are the downsampled, stacked maps that :class:`~hiem_sb3.dqn.HindsightDQN` builds (as
@@ -68,8 +68,11 @@ class HindsightDQNPolicy(BasePolicy):
     :param history: number of stacked frames (4, as HIEM)
     :param dueling: dueling heads (:class:`QNetwork`)
     :param optimizer_class: optimiser class (Adam)
-    :param optimizer_kwargs: extra optimiser arguments (Adam: ``eps=1.5e-4``, as Rainbow's)
+    :param optimizer_kwargs: extra optimiser arguments (None with Adam: ``eps=1.5e-4``, as Rainbow's)
     """
+
+    optimizer_defaults: ClassVar[dict[type[th.optim.Optimizer], dict[str, Any]]] = {th.optim.Adam: {"eps": 1.5e-4}}
+    acts_through: ClassVar[str] = "HindsightDQN.predict, which carries the history"
 
     def __init__(
         self,
@@ -83,49 +86,23 @@ class HindsightDQNPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if optimizer_kwargs is None and optimizer_class is th.optim.Adam:
-            optimizer_kwargs = {"eps": 1.5e-4}
         super().__init__(
-            observation_space,
-            action_space,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            normalize_images=False,
+            observation_space, action_space, net_arch, resolution, history, optimizer_class, optimizer_kwargs
         )
-        check_object_search_space(observation_space)
         for name, value in (("net_arch", net_arch), ("resolution", resolution), ("history", history)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"HindsightDQNPolicy: {name} must be an int >= 1, got {value!r}")
-        target_space = observation_space["target"]
-        assert isinstance(target_space, spaces.Discrete)
-        self.n_labels = int(target_space.n)
-        self.n_actions = int(action_space.n)
-        self.net_arch, self.resolution, self.history, self.dueling = net_arch, resolution, history, bool(dueling)
+        self.dueling = bool(dueling)
         args = (self.n_labels, self.n_actions, resolution, history, net_arch, self.dueling)
         self.q_net = QNetwork(*args)
         self.q_net_target = QNetwork(*args)
-        self.q_net_target.load_state_dict(self.q_net.state_dict())
-        self.q_net_target.requires_grad_(False)
-        opt: Any = self.optimizer_class
-        self.optimizer = opt(self.q_net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.start_target(self.q_net, self.q_net_target)
+        self.optimizer = self.make_optimizer(self.q_net, lr_schedule)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(
-            net_arch=self.net_arch,
-            resolution=self.resolution,
-            history=self.history,
-            dueling=self.dueling,
-            optimizer_class=self.optimizer_class,
-            optimizer_kwargs=self.optimizer_kwargs,
-        )
+        data.update(dueling=self.dueling)
         return data
-
-    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        raise NotImplementedError("HindsightDQNPolicy acts through HindsightDQN.predict, which carries the history")
-
-    def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        raise NotImplementedError("HindsightDQNPolicy acts through HindsightDQN.predict, which carries the history")
 
 
 CnnPolicy = HindsightDQNPolicy

@@ -17,7 +17,7 @@ from torch.nn import functional as F
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, shared_history
 from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
 from hiem_sb3.common.hindsight import hit_masks, scene_task
-from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, base_arguments, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
@@ -326,27 +326,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             _as_threshold(intrinsic_threshold)
         if concurrent_learner:
             check_concurrent_learner(get_device(device))
-        super().__init__(
-            policy,
-            env,
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            replay_buffer_class,
-            replay_buffer_kwargs,
-            num_threads,
-            stats_window_size,
-            tensorboard_log,
-            policy_kwargs,
-            verbose,
-            seed,
-            device,
-        )
+        super().__init__(policy, env, **base_arguments(locals()))
         if _init_setup_model:  # on load the spaces and the threshold come from the saved model
             check_object_search_space(self.observation_space)
         self.variant = variant

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from hiem_sb3.common.networks import (  # noqa: F401  (re-exported: the shared pieces' old home)
@@ -20,10 +19,11 @@ from hiem_sb3.common.networks import (  # noqa: F401  (re-exported: the shared p
     masked_max,
 )
 from hiem_sb3.common.optim import FlatRMSprop
+from hiem_sb3.common.policies import ObjectSearchPolicy
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 
 
-class HIEMPolicy(BasePolicy):
+class HIEMPolicy(ObjectSearchPolicy):
     """The networks of HIEM: high-level Q_h^e + termination, extrinsic Q_l^e, proxy Q_l^i, and targets.
 
     Inputs are the downsampled, stacked maps built by :class:`hiem_sb3.HIEM` (see
@@ -39,8 +39,12 @@ class HIEMPolicy(BasePolicy):
     :param subgoal_label_ids: label ids that may be sub-goals (default: the catalogue's)
     :param optimizer_class: optimiser of each of the three trained networks (RMSprop, the authors',
         on flat buffers: :class:`~hiem_sb3.common.optim.FlatRMSprop`)
-    :param optimizer_kwargs: extra optimiser arguments
+    :param optimizer_kwargs: extra optimiser arguments (None with RMSprop: ``foreach=True``)
     """
+
+    #: torch's RMSprop: one fused update per network, faster on CPU
+    optimizer_defaults: ClassVar[dict[type[th.optim.Optimizer], dict[str, Any]]] = {th.optim.RMSprop: {"foreach": True}}
+    acts_through: ClassVar[str] = "HIEM.predict, which carries the hierarchy state"
 
     def __init__(
         self,
@@ -54,26 +58,12 @@ class HIEMPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = FlatRMSprop,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if optimizer_kwargs is None and optimizer_class is th.optim.RMSprop:
-            optimizer_kwargs = {"foreach": True}  # one fused update per network: faster on CPU
         super().__init__(
-            observation_space,
-            action_space,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            normalize_images=False,
+            observation_space, action_space, net_arch, resolution, history, optimizer_class, optimizer_kwargs
         )
-        check_object_search_space(observation_space)
-        target_space = observation_space["target"]
-        assert isinstance(target_space, spaces.Discrete)
-        self.n_labels = int(target_space.n)
         self.subgoal_label_ids = tuple(int(i) for i in (subgoal_label_ids or default_subgoal_label_ids(self.n_labels)))
         self.n_subgoals = len(self.subgoal_label_ids) + 1  # + "random"
         self.random_subgoal = self.n_subgoals - 1
-        self.n_actions = int(action_space.n)
-        self.net_arch = net_arch
-        self.resolution = resolution
-        self.history = history
         # label id of each sub-goal; the "random" sub-goal reads label 0 but gets a zero channel
         self.register_buffer("_subgoal_labels", th.tensor([*self.subgoal_label_ids, 0], dtype=th.long))
         self._build(lr_schedule)
@@ -87,13 +77,10 @@ class HIEMPolicy(BasePolicy):
         self.low_target = LowLevelNetwork(self.n_actions, *args, n_labels=self.n_labels)
         self.proxy_target = LowLevelNetwork(self.n_actions, *args, n_labels=None)
         for online, target in self.network_pairs():
-            target.load_state_dict(online.state_dict())
-            target.requires_grad_(False)
-        lr = lr_schedule(1)
-        opt: Any = self.optimizer_class
-        self.optimizer_high = opt(self.high.parameters(), lr=lr, **self.optimizer_kwargs)
-        self.optimizer_low = opt(self.low.parameters(), lr=lr, **self.optimizer_kwargs)
-        self.optimizer_proxy = opt(self.proxy.parameters(), lr=lr, **self.optimizer_kwargs)
+            self.start_target(online, target)
+        self.optimizer_high = self.make_optimizer(self.high, lr_schedule)
+        self.optimizer_low = self.make_optimizer(self.low, lr_schedule)
+        self.optimizer_proxy = self.make_optimizer(self.proxy, lr_schedule)
         self.optimizer = self.optimizer_high  # SB3 expects one attribute of that name
 
     def network_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
@@ -122,21 +109,8 @@ class HIEMPolicy(BasePolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(
-            net_arch=self.net_arch,
-            resolution=self.resolution,
-            history=self.history,
-            subgoal_label_ids=self.subgoal_label_ids,
-            optimizer_class=self.optimizer_class,
-            optimizer_kwargs=self.optimizer_kwargs,
-        )
+        data.update(subgoal_label_ids=self.subgoal_label_ids)
         return data
-
-    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        raise NotImplementedError("HIEMPolicy acts through HIEM.predict, which carries the hierarchy state")
-
-    def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        raise NotImplementedError("HIEMPolicy acts through HIEM.predict, which carries the hierarchy state")
 
 
 CnnPolicy = HIEMPolicy

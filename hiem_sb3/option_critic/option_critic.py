@@ -16,7 +16,7 @@ from torch.nn import functional as F
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.networks import check_object_search_space
-from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, check_range
+from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, base_arguments, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
 from hiem_sb3.option_critic.policies import OptionCriticPolicy
 
@@ -211,27 +211,7 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
         )
         for name, number, low, high, options in ranges:
             check_range("OptionCritic", name, number, low, high, **options)
-        super().__init__(
-            policy,
-            env,
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            replay_buffer_class,
-            replay_buffer_kwargs,
-            num_threads,
-            stats_window_size,
-            tensorboard_log,
-            policy_kwargs,
-            verbose,
-            seed,
-            device,
-        )
+        super().__init__(policy, env, **base_arguments(locals()))
         if getattr(self, "observation_space", None) is not None:
             try:
                 check_object_search_space(self.observation_space)

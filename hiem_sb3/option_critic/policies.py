@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
-from hiem_sb3.common.networks import HighLevelNetwork, check_object_search_space
+from hiem_sb3.common.networks import HighLevelNetwork
 from hiem_sb3.common.optim import FlatRMSprop
+from hiem_sb3.common.policies import ObjectSearchPolicy
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
 
 
@@ -51,7 +51,7 @@ class OptionCriticNetwork(nn.Module):
         return self.q_head(features), beta, logits
 
 
-class OptionCriticPolicy(BasePolicy):
+class OptionCriticPolicy(ObjectSearchPolicy):
     """The option-critic network and its target copy (the critic's Q'), with one optimiser.
 
     Inputs are the downsampled, stacked maps built by :class:`hiem_sb3.OptionCritic` (the same as
@@ -67,8 +67,11 @@ class OptionCriticPolicy(BasePolicy):
     :param history: number of stacked frames (4, as HIEM)
     :param optimizer_class: optimiser class (RMSprop on flat buffers:
         :class:`~hiem_sb3.common.optim.FlatRMSprop`)
-    :param optimizer_kwargs: extra optimiser arguments
+    :param optimizer_kwargs: extra optimiser arguments (None with RMSprop: ``foreach=True``)
     """
+
+    optimizer_defaults: ClassVar[dict[type[th.optim.Optimizer], dict[str, Any]]] = {th.optim.RMSprop: {"foreach": True}}
+    acts_through: ClassVar[str] = "OptionCritic.predict, which carries the option"
 
     def __init__(
         self,
@@ -82,51 +85,22 @@ class OptionCriticPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = FlatRMSprop,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if optimizer_kwargs is None and optimizer_class is th.optim.RMSprop:
-            optimizer_kwargs = {"foreach": True}
         super().__init__(
-            observation_space,
-            action_space,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            normalize_images=False,
+            observation_space, action_space, net_arch, resolution, history, optimizer_class, optimizer_kwargs
         )
-        check_object_search_space(observation_space)
         if n_options < 1:
             raise ValueError(f"n_options must be >= 1, got {n_options}")
-        target_space = observation_space["target"]
-        assert isinstance(target_space, spaces.Discrete)
-        self.n_labels = int(target_space.n)
         self.n_options = int(n_options)
-        self.n_actions = int(action_space.n)
-        self.net_arch = net_arch
-        self.resolution = resolution
-        self.history = history
         args = (self.n_labels, self.n_options, self.n_actions, resolution, history, net_arch)
         self.net = OptionCriticNetwork(*args)
         self.net_target = OptionCriticNetwork(*args)
-        self.net_target.load_state_dict(self.net.state_dict())
-        self.net_target.requires_grad_(False)
-        opt: Any = self.optimizer_class
-        self.optimizer = opt(self.net.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.start_target(self.net, self.net_target)
+        self.optimizer = self.make_optimizer(self.net, lr_schedule)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(
-            n_options=self.n_options,
-            net_arch=self.net_arch,
-            resolution=self.resolution,
-            history=self.history,
-            optimizer_class=self.optimizer_class,
-            optimizer_kwargs=self.optimizer_kwargs,
-        )
+        data.update(n_options=self.n_options)
         return data
-
-    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        raise NotImplementedError("OptionCriticPolicy acts through OptionCritic.predict, which carries the option")
-
-    def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
-        raise NotImplementedError("OptionCriticPolicy acts through OptionCritic.predict, which carries the option")
 
 
 CnnPolicy = OptionCriticPolicy
