@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from hiem_sb3.hiem import hiem as hiem_module
+from hiem_sb3.hiem import losses as losses_module
 from hiem_sb3.hiem.hiem import head_termination_loss
 from tests.test_hiem import SOFA, TV, FakeObjectSearchEnv, small_model
 
@@ -147,13 +147,13 @@ def test_beta_next_from(source: str, monkeypatch: pytest.MonkeyPatch) -> None:
         model.policy.high_target.term_head.weight.zero_()
         model.policy.high_target.term_head.bias.fill_(20.0)
     seen: list[th.Tensor] = []
-    original = hiem_module.high_level_target
+    original = losses_module.high_level_target
 
     def spy(*args: Any, **kwargs: Any) -> Any:
         seen.append(args[2])
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(hiem_module, "high_level_target", spy)
+    monkeypatch.setattr(losses_module, "high_level_target", spy)  # batch_target's
     model.compute_losses(data)
     expected = 1.0 if source == "target" else 0.0
     assert th.allclose(seen[-1], th.full_like(seen[-1], expected), atol=1e-6)

@@ -38,10 +38,13 @@ from tests.test_hiem import N_LABELS, SOFA, TV, FakeObjectSearchEnv
 
 Params = dict[str, th.Tensor]
 
-#: parameters after the updates: |fast - reference| <= ATOL + RTOL |reference|. Float rounding in
-#: another order moves a parameter by far less; a planted change of the math (a margin, gamma,
-#: where RMSprop's eps goes) by far more (test_a_planted_change_is_caught)
-RTOL, ATOL = 1e-4, 2e-6
+#: after the updates each parameter tensor has moved by the reference's move, within this share of
+#: its norm: ||(p - p0) - (p_ref - p0)|| <= TOLERANCE ||p_ref - p0||. Float rounding in another
+#: order gives at most 6e-5 here (RMSprop scales every gradient to its running size, so the
+#: small residuals of nearly fitted Q-values carry their rounding into whole steps); a planted
+#: change of the math (a margin, gamma, where RMSprop's eps goes) 0.03 and more
+#: (test_a_planted_change_is_caught)
+TOLERANCE = 1e-3
 
 
 # ------------------------------------------------------------------ the reference networks
@@ -93,6 +96,7 @@ class Reference:
     def __init__(self, model: HIEM) -> None:
         self.m = copy.copy(model)  # its settings as they are now
         state = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+        self.start = {k: v.clone() for k, v in state.items()}
         self.labels = state["_subgoal_labels"]
         self.online: dict[str, Params] = {}
         self.target: dict[str, Params] = {}
@@ -324,11 +328,14 @@ def filled(model: HIEM, frames: int = 240) -> HIEM:
     return model
 
 
-def assert_close_params(model: HIEM, ref: Reference, rtol: float = RTOL, atol: float = ATOL) -> None:
+def assert_close_params(model: HIEM, ref: Reference, tolerance: float = TOLERANCE) -> None:
     state = model.policy.state_dict()
     for net in Reference.NETS:
         for key, expected in ref.online[net].items():
-            th.testing.assert_close(state[f"{net}.{key}"], expected.detach(), rtol=rtol, atol=atol, msg=f"{net}.{key}")
+            name = f"{net}.{key}"
+            moved = (expected.detach() - ref.start[name]).norm()
+            off = (state[name] - expected.detach()).norm()
+            assert off <= tolerance * moved, f"{name}: off by {float(off / max(moved, 1e-30)):.3g} of its move"
         for key, expected in ref.target[net].items():
             assert th.equal(state[f"{net}_target.{key}"], expected), f"{net}_target.{key} moved"
 

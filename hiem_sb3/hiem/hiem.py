@@ -25,9 +25,10 @@ from hiem_sb3.common.subgoals import (
     default_intrinsic_thresholds,
     intrinsic_reward,
 )
-from hiem_sb3.hiem import acting
+from hiem_sb3.hiem import acting, fused
 from hiem_sb3.hiem.acting import HIEMState, OptionHierarchy, OptionRecord
 from hiem_sb3.hiem.losses import (
+    batch_target,
     chosen,
     head_termination_loss,
     high_level_target,
@@ -776,33 +777,22 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         return super().get_parameters()
 
     def _gradient_steps(self, batches: Iterator[Any]) -> dict[str, list[float]]:
-        """One update of every network that learns per batch (:class:`HIEMReplayBufferSamples`); the losses."""
+        """One update of every network that learns per batch (:class:`HIEMReplayBufferSamples`); the losses.
+
+        The gradients come from :func:`hiem_sb3.hiem.fused.gradient_step` where it serves the model
+        (the same math, by hand), else from autograd on :meth:`compute_losses`.
+        """
         self.policy.set_training_mode(True)
-        zero = th.zeros((), device=self.device)
         logs: dict[str, list[float]] = {
             "high_loss": [],
             "termination_loss": [],
             "low_loss": [],
             "proxy_loss": [],
         }
+        by_hand = fused.supports(self)
         for data in batches:
-            losses = self.compute_losses(data)
-            nets = [
-                (
-                    self.policy.optimizer_high,
-                    self.policy.high,
-                    losses["high_loss"] + losses["termination_loss"],
-                ),
-                (self.policy.optimizer_low, self.policy.low, losses["low_loss"]),
-                (self.policy.optimizer_proxy, self.policy.proxy, losses.get("proxy_loss", zero)),
-            ]
-            learning = [(optimizer, net, loss) for optimizer, net, loss in nets if loss.requires_grad]
-            for optimizer, _net, _loss in nets:
-                optimizer.zero_grad()
-            if learning:
-                # the three networks share no parameter, so one backward of the sum gives each its own gradient
-                th.stack([loss for _, _, loss in learning]).sum().backward()
-            for optimizer, net, _loss in learning:
+            losses, learning = fused.gradient_step(self, data) if by_hand else self._autograd_step(data)
+            for net in learning:
                 if net is self.policy.high and self.termination_update == "head":
                     # the termination layer's gradient is clipped on its own (the authors')
                     head, rest = self._high_param_groups()
@@ -810,10 +800,33 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                     clip_grad_norm_(head, self.max_grad_norm)
                 else:
                     clip_grad_norm_(net.parameters(), self.max_grad_norm)
-                optimizer.step()
+                self._optimizer_of(net).step()
             for key, value in losses.items():
                 logs[key].append(float(value.detach()))
         return logs
+
+    def _optimizer_of(self, net: th.nn.Module) -> th.optim.Optimizer:
+        policy = self.policy
+        return {id(policy.high): policy.optimizer_high, id(policy.low): policy.optimizer_low}.get(
+            id(net), policy.optimizer_proxy
+        )
+
+    def _autograd_step(self, data: Any) -> tuple[dict[str, th.Tensor], list[th.nn.Module]]:
+        """The gradients of :meth:`compute_losses` by autograd; the losses and the networks that learn."""
+        losses = self.compute_losses(data)
+        zero = th.zeros((), device=self.device)
+        nets = [
+            (self.policy.high, losses["high_loss"] + losses["termination_loss"]),
+            (self.policy.low, losses["low_loss"]),
+            (self.policy.proxy, losses.get("proxy_loss", zero)),
+        ]
+        learning = [(net, loss) for net, loss in nets if loss.requires_grad]
+        for optimizer in self.policy.optimizers():
+            optimizer.zero_grad()
+        if learning:
+            # the three networks share no parameter, so one backward of the sum gives each its own gradient
+            th.stack([loss for _, loss in learning]).sum().backward()
+        return losses, [net for net, _ in learning]
 
     def _high_param_groups(self) -> tuple[list[th.nn.Parameter], list[th.nn.Parameter]]:
         """The high level's parameters: the termination head's, and the rest."""
@@ -833,20 +846,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         else:  # without termination beta' is 0: the zeros of beta_next
             beta_u = values.beta_next.detach()
         with th.no_grad():
-            target_r, _ = high_level_target(
-                values.q_next_target,
-                values.q_next.detach(),
-                beta_u,
-                data.subgoals,
-                data.next_valid,
-                data.forced_ends,
-                data.extrinsic_rewards,
-                data.dones,
-                self.gamma,
-                self.deliberation_cost if self.use_termination else 0.0,
-            )
-            if self.return_lower_bound:
-                target_r = th.maximum(target_r, data.returns)
+            switch_cost = self.deliberation_cost if self.use_termination else 0.0
+            q_next = values.q_next.detach()
+            bound = self.return_lower_bound
+            target_r = batch_target(data, values.q_next_target, q_next, beta_u, self.gamma, switch_cost, bound)
         is_object = (data.subgoals != self.random_subgoal).float()
         losses = {
             "high_loss": F.mse_loss(chosen(values.q, data.subgoals), target_r),

@@ -9,6 +9,8 @@ calls these.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch as th
 
 from hiem_sb3.hiem.policies import masked_argmax, masked_max
@@ -74,6 +76,40 @@ def high_level_target(
     u = (1.0 - beta) * q_next_target.gather(1, sg).squeeze(1) + beta * q_next_target.gather(1, best).squeeze(1)
     u = u - switch_cost * beta * chosen.to(u.dtype)
     return rewards + gamma * (1.0 - dones) * u, u
+
+
+def batch_target(
+    data: Any,
+    q_next_target: th.Tensor,
+    q_next_online: th.Tensor,
+    beta_next: th.Tensor,
+    gamma: float,
+    switch_cost: float,
+    lower_bound: bool,
+) -> th.Tensor:
+    """:func:`high_level_target`'s R on a replay batch, bounded below by its observed returns if asked.
+
+    :param data: the batch (:class:`~hiem_sb3.common.buffers.HIEMReplayBufferSamples`)
+    :param q_next_target: target-network Q_h(s', .), ``(B, G)``
+    :param q_next_online: online Q_h(s', .), ``(B, G)``
+    :param beta_next: termination probability of each sub-goal in s', ``(B, G)``
+    :param gamma: discount
+    :param switch_cost: value lost by a switch the termination head decides
+    :param lower_bound: R = max(R, the discounted return observed from s) (lower-bound Q-learning)
+    """
+    target_r, _ = high_level_target(
+        q_next_target,
+        q_next_online,
+        beta_next,
+        data.subgoals,
+        data.next_valid,
+        data.forced_ends,
+        data.extrinsic_rewards,
+        data.dones,
+        gamma,
+        switch_cost,
+    )
+    return th.maximum(target_r, data.returns) if lower_bound else target_r
 
 
 def head_termination_loss(
@@ -163,6 +199,7 @@ def intrinsic_target(
 
 
 __all__ = [
+    "batch_target",
     "chosen",
     "head_termination_loss",
     "high_level_target",
