@@ -48,12 +48,16 @@ def pair(**kwargs: Any) -> tuple[HighLevelNetwork, th.optim.Optimizer, HighLevel
 
 
 def assert_same(a: th.nn.Module, b: th.nn.Module) -> None:
+    """The same parameters to the rounding of RMSprop's square root (NumPy's correctly rounded one in
+    FlatRMSprop, torch's, which may be one unit in the last place off, in RMSprop), which RMSprop's
+    scaling of small gradients carries up to 1e-6 in 15 steps of 1e-3; a missed step or a lost
+    running average is a 1e-3 difference."""
     for (name, p), q in zip(a.named_parameters(), b.parameters(), strict=True):
-        assert th.equal(p, q), name
+        th.testing.assert_close(p, q, rtol=1e-5, atol=1e-5, msg=name)
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"weight_decay": 1e-2, "alpha": 0.9, "eps": 1e-5}])
-def test_flat_rmsprop_gives_rmsprops_parameters_bit_for_bit(kwargs: dict[str, Any]) -> None:
+def test_flat_rmsprop_gives_rmsprops_parameters(kwargs: dict[str, Any]) -> None:
     net, optimizer, twin, flat = pair(**kwargs)
     train(net, optimizer, 15)
     train(twin, flat, 15)

@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch as th
 
 
@@ -29,11 +30,12 @@ class _FlatGroup(NamedTuple):
 class FlatRMSprop(th.optim.RMSprop):
     """:class:`torch.optim.RMSprop` whose step runs on one flat buffer per parameter group.
 
-    The arithmetic is RMSprop's own (the same element-wise operations in the same order, so the
-    parameters are bit for bit those of ``RMSprop``), and so is the ``state_dict``: a model saved
-    with either loads into the other. Groups with momentum, ``centered``, ``maximize``,
-    ``capturable`` or ``differentiable``, or with parameters of several devices or dtypes, are
-    stepped by RMSprop's own code.
+    The arithmetic is RMSprop's own (the same element-wise operations in the same order; on the CPU
+    the square root is NumPy's, correctly rounded, where torch's may differ by one unit in the last
+    place, and which is 5-30x faster on the zeros and subnormal numbers of running averages that
+    only decay), and so is the ``state_dict``: a model saved with either loads into the other.
+    Groups with momentum, ``centered``, ``maximize``, ``capturable`` or ``differentiable``, or
+    with parameters of several devices or dtypes, are stepped by RMSprop's own code.
 
     At its first step (and again whenever something replaced a parameter's tensor, a gradient or a
     running average: ``load_state_dict``, ``module.to(device)``) the group's tensors are copied into
@@ -74,6 +76,7 @@ class FlatRMSprop(th.optim.RMSprop):
             **kwargs,
         )
         self._flat: dict[int, _FlatGroup] = {}
+        self._scratch: dict[int, th.Tensor] = {}  # per flat group: room for the denominators
 
     @staticmethod
     def _flattenable(group: dict[str, Any]) -> bool:
@@ -137,6 +140,22 @@ class FlatRMSprop(th.optim.RMSprop):
             offset += n
         return flat
 
+    def _sqrt(self, index: int, square_avg: th.Tensor) -> th.Tensor:
+        """``square_avg.sqrt()`` into a buffer kept for the group; on the CPU by NumPy.
+
+        torch's vectorised CPU square root is 5x slower on zeros and 30x on subnormal numbers than
+        on others (a running average that only decays becomes subnormal in about 7,000 steps, and
+        the parameters that never get a gradient keep zeros), and may round off by one unit in the
+        last place; NumPy's is the processor's, correctly rounded, at one speed.
+        """
+        out = self._scratch.get(index)
+        if out is None or out.shape != square_avg.shape or out.device != square_avg.device:
+            out = self._scratch[index] = th.empty_like(square_avg)
+        if square_avg.device.type == "cpu":
+            np.sqrt(square_avg.numpy(), out=out.numpy())
+            return out
+        return th.sqrt(square_avg, out=out)
+
     def _flat_group(self, index: int, group: dict[str, Any]) -> _FlatGroup | None:
         """The group's flat buffers (laid out afresh where needed), None for a group RMSprop steps itself."""
         if not self._flattenable(group):
@@ -195,7 +214,7 @@ class FlatRMSprop(th.optim.RMSprop):
                 grad = grad.add(flat.param, alpha=group["weight_decay"])
             flat.step.add_(1.0)
             flat.square_avg.mul_(group["alpha"]).addcmul_(grad, grad, value=1 - group["alpha"])
-            avg = flat.square_avg.sqrt().add_(group["eps"])
+            avg = self._sqrt(index, flat.square_avg).add_(group["eps"])
             flat.param.addcdiv_(grad, avg, value=-group["lr"])
         if others:
             with self._only(others):
@@ -238,7 +257,11 @@ def clip_grad_norm_(parameters: Iterable[th.Tensor], max_norm: float) -> th.Tens
     if flat is None:
         return th.nn.utils.clip_grad_norm_(params, max_norm)
     total = th.linalg.vector_norm(flat)
-    flat.mul_(th.clamp(max_norm / (total + 1e-6), max=1.0))
+    coefficient = max_norm / (total + 1e-6)
+    if flat.device.type != "cpu":
+        flat.mul_(th.clamp(coefficient, max=1.0))
+    elif coefficient < 1.0:  # torch multiplies by the coefficient clamped at 1, which changes nothing at 1
+        flat.mul_(coefficient)
     return total
 
 
