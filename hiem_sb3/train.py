@@ -24,10 +24,11 @@ Example::
 **Resuming**: ``hiem-train --out runs/x --resume`` continues a killed run from its last
 checkpoint: model and optimiser state, ``num_timesteps`` (so every schedule goes on where it
 was), the random generators (Python, numpy, torch, the action space, each env's), the
-evaluations so far, the episodes in progress (replayed from their start) and, with
-``--save-replay-buffer``, the replay buffer. With the replay buffer the resumed run is the
-uninterrupted one, bit for bit, when each env is a separate process-local env (``--vec-env
-dummy``, the default for one env); without it, the buffer refills from the checkpoint on.
+evaluations so far, the episodes in progress (with ``--vec-env dummy``, the default for one env,
+replayed from their start; with ``native`` restored as they were) with the hierarchy's options and
+histories and, with ``--save-replay-buffer``, the replay buffer. With the replay buffer the resumed
+run is the uninterrupted one, bit for bit (:mod:`hiem_sb3.common.checkpoints`); without it, the
+buffer refills from the checkpoint on.
 Checkpoints are taken at the start of a rollout, where nothing is half-collected, and at the
 end. ``--resume`` on a finished run (``result.json`` written) says so and changes nothing.
 """

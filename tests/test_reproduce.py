@@ -214,7 +214,7 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(
     assert frames == sorted(frames) and frames[0] <= saved < frames[-1]  # the curve before the cut is kept
     resumed = load(folder / "model.zip")
     assert "proxy" in resumed.frozen_parts  # type: ignore[attr-defined]
-    assert resumed.learning_starts == saved + QUICK.learning_starts  # type: ignore[attr-defined]
+    assert resumed.learning_starts == QUICK.learning_starts  # type: ignore[attr-defined]  # the replay came back
 
 
 def test_progress_lines_and_the_table_count_the_frames_trained(

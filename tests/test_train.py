@@ -186,11 +186,15 @@ def _interrupt_at(monkeypatch: pytest.MonkeyPatch, frames: int) -> None:
     monkeypatch.setattr(ResumableCheckpointCallback, "_on_step", on_step)
 
 
-@pytest.mark.parametrize("algo", ["hiem", "oc", "a2c"])
+@pytest.mark.parametrize(
+    ("algo", "vec_env"),
+    [("hiem", ()), ("oc", ()), ("a2c", ()), ("hiem", ("--n-envs", "2", "--vec-env", "native"))],
+    ids=["hiem", "oc", "a2c", "hiem-native"],
+)
 def test_an_interrupted_run_resumes_to_the_uninterrupted_one(
-    scene: Path, tmp_path: Path, algo: str, monkeypatch: pytest.MonkeyPatch
+    scene: Path, tmp_path: Path, algo: str, vec_env: tuple[str, ...], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    extra = ("--eval-freq", "60", "--save-freq", "60", "--save-replay-buffer", "--no-progress", "--seed", "3")
+    extra = ("--eval-freq", "60", "--save-freq", "60", "--save-replay-buffer", "--no-progress", "--seed", "3", *vec_env)
     whole = train.run(command(scene, tmp_path, algo, tmp_path / "whole", 180, *extra))
     out = tmp_path / "cut"
     with monkeypatch.context() as m:

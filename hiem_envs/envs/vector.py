@@ -509,6 +509,39 @@ class ObjectSearchVectorEnv(VectorEnv):
         self.np_random  # noqa: B018 - creates the unset ones
         return tuple(self._rng_seeds)
 
+    #: the per sub-env arrays of :meth:`get_state` (observations and infos are functions of them)
+    _STATE_ARRAYS = ("_pose", "_slot", "_elapsed", "_start_dist", "_collided", "_started", "_autoreset_envs")
+
+    def get_state(self) -> dict[str, Any]:
+        """Every sub-env's running episode and random generator, as plain data (for checkpoints).
+
+        :meth:`set_state` puts them back, so that the following steps and resets are the ones that
+        would have followed here.
+        """
+        state: dict[str, Any] = {k: getattr(self, k).copy() for k in self._STATE_ARRAYS}
+        state["rngs"] = [None if r is None else r.bit_generator.state for r in self._rngs]
+        state["rng_seeds"] = list(self._rng_seeds)
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`get_state` of a vector env of the same scene and ``num_envs``.
+
+        :param state: from :meth:`get_state`
+        """
+        if len(state["rngs"]) != self.num_envs:
+            raise ValueError(f"the state is of {len(state['rngs'])} sub-envs, this vector env has {self.num_envs}")
+        for key in self._STATE_ARRAYS:
+            getattr(self, key)[:] = state[key]
+        rngs: list[np.random.Generator | None] = []
+        for saved in state["rngs"]:
+            if saved is None:
+                rngs.append(None)
+                continue
+            rng = np.random.Generator(getattr(np.random, saved["bit_generator"])())
+            rng.bit_generator.state = saved
+            rngs.append(rng)
+        self._rngs, self._rng_seeds = rngs, list(state["rng_seeds"])
+
     @property
     def poses(self) -> list[tuple[int, int, int]]:
         """Every sub-env's pose (cell x, cell y, heading); privileged, for evaluation."""

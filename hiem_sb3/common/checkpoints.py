@@ -7,6 +7,7 @@ complete one and :func:`restore_checkpoint` puts a loaded model back where it wa
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import pickle
@@ -23,9 +24,10 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.save_util import load_from_zip_file
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 
 from hiem_sb3.common.callbacks import ObjectSearchEvalCallback
+from hiem_sb3.common.vec_env import ObjectSearchVecEnv
 
 #: a run's checkpoint folder, and the file in it naming the last complete checkpoint
 CHECKPOINTS = "checkpoints"
@@ -81,20 +83,110 @@ class EpisodeRecorder(gym.Wrapper):
         return obs
 
 
-def _recorders(venv: VecEnv) -> list[EpisodeRecorder] | None:
-    while not isinstance(venv, DummyVecEnv) and hasattr(venv, "venv"):
-        venv = venv.venv
-    if isinstance(venv, DummyVecEnv) and all(isinstance(e, EpisodeRecorder) for e in venv.envs):
-        return list(venv.envs)  # type: ignore[arg-type]
+def _layers(venv: VecEnv) -> list[VecEnv]:
+    """The layers of a VecEnv, its ``VecEnvWrapper`` layers (outermost first) down to the base VecEnv."""
+    layers = [venv]
+    while isinstance(layers[-1], VecEnvWrapper):
+        layers.append(layers[-1].venv)
+    return layers
+
+
+def _pending(venv: VecEnv) -> dict[str, Any]:
+    """A base VecEnv's seeds and options for its next ``reset`` (None after the reset that used them)."""
+    return {"seeds": list(venv._seeds), "options": copy.deepcopy(venv._options)}
+
+
+def _set_pending(venv: VecEnv, state: dict[str, Any]) -> None:
+    venv._seeds, venv._options = list(state["seeds"]), copy.deepcopy(state["options"])
+
+
+def _layer_state(layer: VecEnv) -> dict[str, Any] | None:
+    """One layer's state, None when it cannot be saved (see :func:`vec_env_state`)."""
+    if isinstance(layer, VecEnvWrapper):
+        get_state = getattr(layer, "get_state", None)
+        return None if get_state is None else {"wrapper": get_state()}
+    if isinstance(layer, ObjectSearchVecEnv):
+        return {
+            **_pending(layer),
+            "vector": layer.vector_env.get_state(),
+            "returns": layer._returns.copy(),
+            "lengths": layer._lengths.copy(),
+            "reset_infos": copy.deepcopy(layer.reset_infos),
+            "info_keys": list(layer._info_keys),
+        }
+    if isinstance(layer, DummyVecEnv) and all(isinstance(e, EpisodeRecorder) for e in layer.envs):
+        return {**_pending(layer), "episodes": [e.get_state() for e in layer.envs]}  # type: ignore[attr-defined]
     return None
 
 
+def _set_layer_state(layer: VecEnv, state: dict[str, Any]) -> None:
+    if isinstance(layer, VecEnvWrapper):
+        layer.set_state(state["wrapper"])  # type: ignore[attr-defined]
+        return
+    if isinstance(layer, ObjectSearchVecEnv):
+        layer.vector_env.set_state(state["vector"])
+        layer._returns[:], layer._lengths[:] = state["returns"], state["lengths"]
+        layer.reset_infos, layer._info_keys = copy.deepcopy(state["reset_infos"]), list(state["info_keys"])
+    else:
+        for env, episode in zip(layer.envs, state["episodes"], strict=True):  # type: ignore[attr-defined]
+            env.set_state(episode)
+    _set_pending(layer, state)
+
+
+def vec_env_state(venv: VecEnv) -> list[dict[str, Any]] | None:
+    """Everything a VecEnv's next steps depend on, layer by layer (outermost first); None where a
+    layer's state cannot be saved.
+
+    A layer can be saved when it is an :class:`~hiem_sb3.common.vec_env.ObjectSearchVecEnv` (its
+    sub-envs' episodes and generators), a ``DummyVecEnv`` of :class:`EpisodeRecorder` (their
+    episodes are replayed) or a ``VecEnvWrapper`` with ``get_state()`` / ``set_state(state)``
+    (:class:`~hiem_sb3.reproduce.building.VecHistory`'s frame stacks; ``{}`` for a stateless one).
+    The seeds and options a base VecEnv keeps for its next ``reset`` are part of it.
+
+    :param venv: the VecEnv
+    """
+    states = [_layer_state(layer) for layer in _layers(venv)]
+    return None if any(s is None for s in states) else states  # type: ignore[return-value]
+
+
+def set_vec_env_state(venv: VecEnv, state: list[dict[str, Any]]) -> None:
+    """Restore a :func:`vec_env_state` into a VecEnv built as the saved one was.
+
+    :param venv: the VecEnv
+    :param state: from :func:`vec_env_state`
+    """
+    layers = _layers(venv)
+    if len(layers) != len(state):
+        raise ValueError(f"the saved VecEnv had {len(state)} layers, this one has {len(layers)}")
+    for layer, layer_state in zip(layers, state, strict=True):
+        _set_layer_state(layer, layer_state)
+
+
+#: model attributes of the rollout in progress that SB3's save leaves out or that ``load`` resets:
+#: the last observation, episode starts, the hierarchy's state (options, histories) and the
+#: transitions OptionCritic collects for its next update
+ROLLOUT_ATTRIBUTES = (
+    "_last_obs",
+    "_last_episode_starts",
+    "_last_original_obs",
+    "_episode_starts",
+    "_train_state",
+    "_fresh",
+)
+
+
+def rollout_state(model: BaseAlgorithm) -> dict[str, Any]:
+    """The :data:`ROLLOUT_ATTRIBUTES` the model has, copied."""
+    return {k: copy.deepcopy(getattr(model, k)) for k in ROLLOUT_ATTRIBUTES if hasattr(model, k)}
+
+
 def rng_state(model: BaseAlgorithm) -> dict[str, Any]:
-    """Every random generator a training step draws from (Python, numpy, torch, the action space)."""
+    """Every random generator a training step draws from (Python, numpy, torch and CUDA, the action space)."""
     return {
         "python": random.getstate(),
         "numpy": np.random.get_state(),
         "torch": th.get_rng_state(),
+        "cuda": th.cuda.get_rng_state_all() if th.cuda.is_available() and th.cuda.is_initialized() else None,
         "action_space": model.action_space.np_random.bit_generator.state,
     }
 
@@ -108,6 +200,8 @@ def set_rng_state(model: BaseAlgorithm, state: dict[str, Any]) -> None:
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
     th.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and th.cuda.is_available():
+        th.cuda.set_rng_state_all(state["cuda"])
     model.action_space.np_random.bit_generator.state = state["action_space"]
 
 
@@ -115,14 +209,18 @@ class ResumableCheckpointCallback(BaseCallback):
     """Every ``save_freq`` env steps, at the start of a rollout, write a resumable checkpoint.
 
     A checkpoint is a folder ``checkpoints/ckpt_<steps>``: ``model.zip`` (SB3's save: parameters,
-    optimisers, ``num_timesteps``, the last observation), ``replay_buffer.pkl`` when asked, and
-    ``state.pkl`` (random generators, the training loop's hierarchy state, the running episodes,
-    the evaluations so far). It is written under a temporary name and renamed, then
+    optimisers, target networks, counters and schedules), ``replay_buffer.pkl`` when asked, and
+    ``state.pkl``: the random generators (:func:`rng_state`), the rollout in progress
+    (:func:`rollout_state`: last observation, the hierarchy's options and histories), the training
+    VecEnv's state (:func:`vec_env_state`: the running episodes and each sub-env's generator), the
+    evaluations so far with the evaluation VecEnv's state, and the caller's ``extra_state``. With the
+    replay buffer and a VecEnv whose state can be saved, a run resumed from it goes on exactly as the
+    uninterrupted run does. It is written under a temporary name and renamed, then
     ``checkpoints/latest.json`` is replaced: a kill at any moment leaves the previous one usable.
 
     :param folder: the ``checkpoints`` folder
     :param save_freq: env steps between checkpoints
-    :param venv: the training VecEnv (its episodes are recorded when it is a DummyVecEnv of recorders)
+    :param venv: the training VecEnv
     :param eval_callback: the evaluation callback whose history is saved too
     :param save_replay_buffer: include the replay buffer
     :param keep: checkpoints kept
@@ -166,13 +264,12 @@ class ResumableCheckpointCallback(BaseCallback):
         replay = self.save_replay_buffer and getattr(self.model, "replay_buffer", None) is not None
         if replay:
             self.model.save_replay_buffer(tmp / "replay_buffer.pkl")  # type: ignore[attr-defined]
-        recorders = _recorders(self.venv)
         ev = self.eval_callback
         state = {
             "num_timesteps": steps,
             "rng": rng_state(self.model),
-            "train_state": getattr(self.model, "_train_state", None),
-            "envs": None if recorders is None else [r.get_state() for r in recorders],
+            "rollout": rollout_state(self.model),
+            "venv": vec_env_state(self.venv),
             "eval": None
             if ev is None
             else {
@@ -180,6 +277,7 @@ class ResumableCheckpointCallback(BaseCallback):
                 "best_spl": ev.best_spl,
                 "last_metrics": ev.last_metrics,
                 "last_eval_step": ev._last_eval_step,
+                "env": vec_env_state(ev.eval_env) if isinstance(ev.eval_env, VecEnv) else None,
             },
             "replay_buffer": replay,
             "extra": None if self.extra_state is None else self.extra_state(),
@@ -234,9 +332,9 @@ def restore_checkpoint(
     """Put a loaded model, its envs and the evaluation history back where the checkpoint was taken.
 
     :param model: the checkpoint's ``model.zip``, loaded with ``venv`` as its env
-    :param venv: the training VecEnv (its episodes are replayed when it is a DummyVecEnv of
-        :class:`EpisodeRecorder`; otherwise the episodes in progress start afresh)
-    :param eval_cb: the evaluation callback whose history comes back (None: none)
+    :param venv: the training VecEnv, built as the saved one was (its running episodes come back
+        when :func:`vec_env_state` could save it; otherwise they start afresh)
+    :param eval_cb: the evaluation callback whose history (and evaluation VecEnv) comes back (None: none)
     :param checkpoint: the checkpoint's folder (:func:`latest_checkpoint`)
     :param who: the command named in the message about restarted episodes
     :return: the env steps at which the checkpoint was taken
@@ -244,7 +342,7 @@ def restore_checkpoint(
     with open(checkpoint / "state.pkl", "rb") as f:
         state = pickle.load(f)
     # load() runs _setup_model after restoring the saved attributes, and some algorithms reset
-    # counters there (OptionCritic's _n_calls, option statistics): put the saved ones back
+    # counters there (HIEM's and OptionCritic's _n_calls, option statistics): put the saved ones back
     data, _, _ = load_from_zip_file(checkpoint / "model.zip", device=model.device)
     data = data or {}
     data.pop("buffer_size", None)  # left as load() made it: it converts the per-env number of older saves
@@ -253,16 +351,11 @@ def restore_checkpoint(
             setattr(model, key, value)
     if state.get("replay_buffer") and (checkpoint / "replay_buffer.pkl").is_file():
         model.load_replay_buffer(checkpoint / "replay_buffer.pkl")  # type: ignore[attr-defined]
-    recorders = _recorders(venv)
-    if recorders is not None and state["envs"] is not None:
-        base = venv
-        while hasattr(base, "venv"):
-            base = base.venv
-        base._reset_seeds()  # loading re-seeded the envs for a reset that will not come
-        for rec, env_state in zip(recorders, state["envs"], strict=True):
-            rec.set_state(env_state)
-        if state["train_state"] is not None:
-            model._train_state = state["train_state"]  # type: ignore[attr-defined]
+    saved_venv = state.get("venv")  # None: not savable, or a checkpoint of an older version
+    if saved_venv is not None and vec_env_state(venv) is not None:
+        set_vec_env_state(venv, saved_venv)
+        for key, value in state["rollout"].items():
+            setattr(model, key, value)
     else:
         print(f"{who}: the episodes in progress restart (this vector env is not replayable)", flush=True)
         model._last_obs = None  # type: ignore[assignment]
@@ -273,5 +366,8 @@ def restore_checkpoint(
         eval_cb.best_spl = state["eval"]["best_spl"]
         eval_cb.last_metrics = state["eval"]["last_metrics"]
         eval_cb._last_eval_step = state["eval"]["last_eval_step"]
+        saved_eval_env = state["eval"].get("env")
+        if saved_eval_env is not None and isinstance(eval_cb.eval_env, VecEnv):
+            set_vec_env_state(eval_cb.eval_env, saved_eval_env)
     set_rng_state(model, state["rng"])
     return int(state["num_timesteps"])

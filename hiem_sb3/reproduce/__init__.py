@@ -16,8 +16,9 @@ them on the same fixed episodes and writes into ``--out``:
   training wall time, one line per learned row;
 - ``trajectories.png``: like the paper's Fig. 3, the top-down trajectories of DQN, h-DQN,
   HIEM-low and HIEM from one start, HIEM-family segments coloured by the running sub-goal;
-- ``methods/<row>/seed<k>/``: the run's checkpoint (``model.zip``), ``result.json`` and the
-  learning-curve files of :class:`hiem_sb3.ObjectSearchEvalCallback`.
+- ``methods/<row>/seed<k>/``: the run's checkpoint (``model.zip``), ``result.json``, the
+  learning-curve files of :class:`hiem_sb3.ObjectSearchEvalCallback` and ``curve.jsonl`` (one JSON
+  line per learning-curve point, appended as the run goes: frames, episodes, training wall time, SR, SPL).
 
 **Staged training, as the authors trained.** A ``proxy`` stage (not a row) pretrains the proxy on
 the approach task: h-DQN whose high level picks uniformly among the valid sub-goals
@@ -49,14 +50,32 @@ HIEM-proxy keep their fixed alpha). The fixed episodes are played side by side, 
 **Resuming**: a (row, seed) whose ``methods/<row>/seed<k>/result.json`` exists is not trained
 again (its saved result is used), so re-running the same command after an interruption continues
 with the remaining runs. A run in training writes a checkpoint every ``checkpoint_freq`` frames
-(``methods/<row>/seed<k>/checkpoints/``: model, optimisers, schedules, random generators, its
-learning curve so far; the replay buffer is left out, it would be hundreds of MB a run); with
-``--resume`` an interrupted run continues from its last checkpoint (the episodes that were in
-progress start afresh and the replay buffer refills for ``learning_starts`` frames before the
-updates go on, so the result is not bit-identical to an uninterrupted run's), without it the run
-starts again from scratch. Delete a run's
-folder to redo it, or pass ``--overwrite`` to redo all. The fixed episodes are read back from
-``episodes.json`` so that every run is judged on the same ones, and a folder written with other
+(``methods/<row>/seed<k>/checkpoints/``, the last one only, removed once the run's result is
+written); with ``--resume`` an interrupted run continues from it, without it the run starts again
+from scratch. So ``--resume`` resumes the whole pipeline: finished stages are skipped and the
+running one goes on from its checkpoint.
+
+**Resumed runs are exact.** A checkpoint holds everything the rest of a run depends on: the
+parameters, optimisers and target networks; the counters and schedules (``num_timesteps``, the
+episode count behind alpha and epsilon, ``_n_updates``, the target-copy clock, ``learning_starts``
+untouched); the replay buffer; every random generator (Python's, NumPy's global one, torch's, the
+action space's, each training and each evaluation sub-env's); the episodes in progress with the
+hierarchy's options and frame histories and the last observation; the learning curve and episode
+count so far (:mod:`hiem_sb3.common.checkpoints`). A run killed at any moment and resumed ends as
+the uninterrupted run does, bit for bit: the same metrics, the same learning curve (its wall times
+aside) and the same parameters, on the same machine and software (``tests/test_resume.py``: cuts
+at one and at several checkpoints, across stages). A resumed HIEM-class run starts from its
+checkpoint, never from its stage's model again. That holds with ``--concurrent-learner`` too: the
+acting process waits for each update period's request before it acts on the weights it brings, so
+nothing depends on the learner's timing and the run is the serial run with the policy one update
+period behind (checked by the same test). One difference: writing a checkpoint pulls the learner's
+newest weights into the acting process, which then acts one period less behind until the next
+update, so with the concurrent learner ``checkpoint_freq`` is part of a run's results (as it is of
+the folder's settings). A checkpoint of a ``paper``-budget HIEM run takes about 95 MB (88 MB of it
+the 10,000-transition replay), one of the ``laptop`` budget's 100,000 transitions about 860 MB.
+
+Delete a run's folder to redo it, or pass ``--overwrite`` to redo all. The fixed episodes are read
+back from ``episodes.json`` so that every run is judged on the same ones, and a folder written with other
 settings (``settings.json``) is refused rather than mixed; rows added since (or a row whose spec
 changed but has no saved result), and other seeds, just join it. The table and ``results.json``
 cover every (row, seed) with a saved result in ``--out``, so runs of different ``--methods`` or

@@ -73,7 +73,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="runs interrupted in training continue from their last checkpoint (else they start afresh)",
+        help="runs interrupted in training continue from their last checkpoint, ending exactly as if never "
+        "interrupted (else they start afresh)",
     )
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once, one process each (default 1)")
     parser.add_argument(

@@ -32,6 +32,9 @@ from hiem_sb3.common.metrics import METRIC_KEYS, EpisodeRecord, summarize
 from hiem_sb3.reproduce.building import base_vec_env, build_model, make_env, make_vec
 from hiem_sb3.reproduce.settings import FIGURE_METHODS, PROTOCOLS, MethodSpec, Settings, _clean
 
+#: a run's learning curve, one JSON line per evaluation, appended as the run goes
+CURVE_FILE = "curve.jsonl"
+
 
 def part_fingerprint(model: Any, part: str) -> str:
     """SHA-256 of a policy part's weights (its ``state_dict``, in key order): equal iff the weights are.
@@ -151,11 +154,15 @@ class CurveCallback(ObjectSearchEvalCallback):
     episodes, recording frames, episodes and training wall time (evaluations left out) per point,
     and stopping training after ``max_episodes`` episodes (0: never).
 
+    Each point is also appended, as one JSON line, to ``curve.jsonl`` in ``log_path`` as soon as it
+    is measured, so that a long run's curve can be read (or committed) while it grows; the file is
+    started afresh with the callback, and rewritten with the restored points on a resume.
+
     :param eval_env: a VecEnv of ``len(episodes)`` sub-envs (or fewer: played in chunks)
     :param eval_freq: frames between evaluations
     :param episodes: the fixed curve episodes
     :param exploration_rate: evaluation epsilon (alpha 0, :func:`evaluation_alpha`)
-    :param log_path: folder of ``evaluations.json``
+    :param log_path: folder of ``evaluations.json`` and ``curve.jsonl``
     :param max_episodes: training episode budget (0: none)
     """
 
@@ -182,6 +189,13 @@ class CurveCallback(ObjectSearchEvalCallback):
         self.start = time.perf_counter()
         self.eval_wall = 0.0
         self.curve: list[dict[str, Any]] = []
+        self.curve_path = Path(log_path) / CURVE_FILE
+        self._write_curve_file()
+
+    def _write_curve_file(self) -> None:
+        """``curve.jsonl`` with the points so far (none at the start)."""
+        self.curve_path.parent.mkdir(parents=True, exist_ok=True)
+        self.curve_path.write_text("".join(json.dumps(_clean(point)) + "\n" for point in self.curve))
 
     def train_wall(self) -> float:
         """Seconds of training so far, evaluations left out."""
@@ -199,13 +213,14 @@ class CurveCallback(ObjectSearchEvalCallback):
         return {"curve": self.curve, "n_episodes": self.n_episodes, "train_wall": self.train_wall(), "init": init}
 
     def set_extra_state(self, state: dict[str, Any]) -> dict[str, Any] | None:
-        """Restore :meth:`extra_state`; returns the run's ``init`` record.
+        """Restore :meth:`extra_state` (and ``curve.jsonl``, to its points); returns the run's ``init`` record.
 
         :param state: from :meth:`extra_state`
         """
         self.curve = list(state["curve"])
         self.n_episodes = int(state["n_episodes"])
         self.start, self.eval_wall = time.perf_counter() - float(state["train_wall"]), 0.0
+        self._write_curve_file()
         init: dict[str, Any] | None = state["init"]
         return init
 
@@ -222,15 +237,16 @@ class CurveCallback(ObjectSearchEvalCallback):
         assert self.episodes is not None
         metrics = evaluate_batch(self.model, self.eval_env, self.episodes, False, self.exploration_rate)  # type: ignore[arg-type]
         self.eval_wall += time.perf_counter() - start
-        self.curve.append(
-            {
-                "timesteps": int(self.num_timesteps),
-                "episodes": self.n_episodes,
-                "wall_s": wall,
-                "spl": metrics["spl"],
-                "success_rate": metrics["success_rate"],
-            }
-        )
+        point = {
+            "timesteps": int(self.num_timesteps),
+            "episodes": self.n_episodes,
+            "wall_s": wall,
+            "spl": metrics["spl"],
+            "success_rate": metrics["success_rate"],
+        }
+        self.curve.append(point)
+        with open(self.curve_path, "a") as f:
+            f.write(json.dumps(_clean(point)) + "\n")
         return metrics
 
 
@@ -427,13 +443,12 @@ def run_method(
         )
         start_frames = 0
         if checkpoint is not None:
-            model = type(model).load(checkpoint / "model.zip", env=train_env, device=model.device)
+            # the checkpoint's model replaces the one built (its stage init included): free that one first
+            cls, device = type(model), model.device
+            del model
+            model = cls.load(checkpoint / "model.zip", env=train_env, device=device)
             start_frames = restore_checkpoint(model, train_env, eval_cb, checkpoint, who="hiem-reproduce")
             init = eval_cb.set_extra_state(checkpoint_extra(checkpoint))
-            # the replay buffer is not checkpointed: it refills before the updates go on (counted from
-            # the settings, not the loaded model, whose value an earlier resume has already moved)
-            if hasattr(model, "learning_starts"):
-                model.learning_starts = start_frames + settings.learning_starts
             print(f"{spec.label}, seed {seed}: resumed at {start_frames} frames ({checkpoint})", flush=True)
         target = trained_frames(model, spec.timesteps, start_frames)
         budget = f"{spec.episodes} episodes (at most {target} frames)" if spec.episodes else f"{target} frames"
@@ -447,6 +462,8 @@ def run_method(
                     settings.checkpoint_freq,
                     train_env,
                     eval_cb,
+                    save_replay_buffer=True,
+                    keep=1,  # latest.json moves only once the new one is complete
                     start=start_frames,
                     extra_state=lambda: eval_cb.extra_state(init),
                 )
@@ -502,6 +519,7 @@ def run_method(
         }
     )
     result_path.write_text(json.dumps(result, indent=1) + "\n")
+    shutil.rmtree(folder / CHECKPOINTS, ignore_errors=True)  # a finished run is not resumed: free the disk
     m = result["metrics"]
     print(
         f"{spec.label}, seed {seed}: SR {m['success_rate']:.2f}, SPL {m['spl']:.3f}, train {train_wall:.0f} s, "
