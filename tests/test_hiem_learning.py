@@ -8,15 +8,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.evaluation import evaluate_policy
 
-from hiem_sb3 import HIEM
+from hiem_sb3 import HIEM, RandomPolicy, evaluate, make_episodes
 from hiem_sb3 import make_vec_env as hiem_make_vec_env
 from hiem_sb3.common.subgoals import label_shares
 
 hiem_envs = pytest.importorskip("hiem_envs")
-TARGET = "television"
+# the quickstart's task (examples/quickstart.py)
+MUSIC_PLAYER: dict[str, Any] = {"scene": "studio", "targets": ["music_player"], "max_episode_steps": 200}
 
 
 def studio(**kwargs: Any) -> gym.Env:
@@ -96,60 +95,60 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
     assert proxy_rate >= random_rate + 0.1
 
 
-def test_hiem_finds_one_studio_target() -> None:
-    # 8 envs of the shared vector env, acted for in one batch, at a replay ratio of 16 (2 batches
-    # of 64 per step of 8 envs): half the updates of one env at train_freq=2, and half the time.
-    # Measured over seeds 0, 1, 2 (on 30 episodes of another evaluation env): SR 0.97, 0.93, 1.00 at
-    # epsilon 0.05, mean length 34, 61, 51; greedy 0.87, 0.73, 0.77 (at a learning rate of 1e-3 the
-    # seeds spread from 0.73 to 1.00)
-    env = hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=0, env_kwargs={"scene": "studio", "targets": [TARGET]})
-    eval_env = make_vec_env(studio, n_envs=1, seed=500, env_kwargs={"targets": [TARGET]})
-    rng = np.random.default_rng(0)
-    random_lengths = []
-    for _ in range(30):  # the uniformly random policy, for comparison
-        eval_env.reset()
-        done, length = np.array([False]), 0
-        while not done[0]:
-            _, _, done, _ = eval_env.step(rng.integers(6, size=1))
-            length += 1
-        random_lengths.append(length)
+def studio_search(seed: int) -> dict[str, dict[str, Any]]:
+    """The quickstart's run (examples/quickstart.py): HIEM trained for the studio's music player on 8 envs of
+    200-step episodes, then random, greedy HIEM and HIEM at epsilon 0.05 on the same 30 fixed episodes.
+
+    :param seed: training seed (the episodes are the quickstart's of seed 0)
+    """
+    env = hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=seed, env_kwargs=MUSIC_PLAYER)
     model = HIEM(
         "CnnPolicy",
         env,
         learning_starts=500,
-        train_freq=1,
-        gradient_steps=2,
-        batch_size=64,
+        train_freq=1,  # one batch of 64 per step of the 8 envs: replay ratio 8
         target_update_interval=1000,
         exploration_fraction=0.3,
         alpha_fraction=0.5,
         buffer_size=20_000,  # in all: 2,500 per env
         learning_rate=5e-4,
+        gamma=0.9,  # the quickstart's settings for so short a run: README "What the quickstart does"
+        option_end="lost",
+        proxy_terminal="reached_or_lost",
+        return_lower_bound=True,
         policy_kwargs={"net_arch": 128},
-        seed=0,
+        seed=seed,
     )
-    model.learn(16_000)
+    model.learn(32_000)
+    env.close()
     assert model.alpha == 0.0  # acting with the extrinsic low level at the end
-    # Evaluation protocol: epsilon-greedy with epsilon 0.05 at both levels (termination sampled
-    # from beta), the evaluation protocol of the DQN paper (Mnih et al. 2015) that HIEM's learning
-    # builds on. Fully greedy HIEM can loop on this deterministic env: a greedy policy over a
-    # 4-frame, 10x10 input maps aliased states to the same action forever (measured 0.93 greedy
-    # vs 1.00 at epsilon 0.05 on one run, 0.80 vs 1.00 on another, 0.57-0.70 greedy earlier), so greedy is
-    # printed and held to a lower bar, and the 0.9 bar is asserted under epsilon 0.05.
-    greedy_rewards, greedy_lengths = evaluate_policy(
-        model, eval_env, n_eval_episodes=30, deterministic=True, return_episode_rewards=True
-    )
-    greedy_rate = float(np.mean(np.asarray(greedy_rewards) > 0))
-    model.exploration_rate = 0.05
-    rewards, lengths = evaluate_policy(
-        model, eval_env, n_eval_episodes=30, deterministic=False, return_episode_rewards=True
-    )
-    success_rate = float(np.mean(np.asarray(rewards) > 0))
-    print(
-        f"HIEM success rate {success_rate:.2f} at epsilon 0.05, mean length {np.mean(lengths):.1f}; "
-        f"greedy {greedy_rate:.2f}, mean length {np.mean(greedy_lengths):.1f} "
-        f"(random policy: {np.mean(random_lengths):.1f})"
-    )
-    assert success_rate >= 0.9
-    assert np.mean(lengths) < 0.75 * np.mean(random_lengths)
-    assert greedy_rate >= 0.5
+    eval_env = gym.make("ObjectSearch-v0", **MUSIC_PLAYER)
+    episodes = make_episodes(eval_env, 30, seed=1)
+    np.random.seed(seed)  # HIEM's epsilon-greedy draws from numpy's global generator
+    results = {
+        "random": evaluate(RandomPolicy(eval_env, seed=0), eval_env, episodes=episodes),
+        "greedy": evaluate(model, eval_env, episodes=episodes, deterministic=True),
+        # the DQN evaluation protocol (Mnih et al. 2015): epsilon 0.05 at both levels
+        "epsilon 0.05": evaluate(model, eval_env, episodes=episodes, deterministic=False, exploration_rate=0.05),
+    }
+    eval_env.close()
+    return results
+
+
+def assert_finds_the_music_player(results: dict[str, dict[str, Any]]) -> None:
+    """HIEM finds the music player clearly more often, and by shorter paths, than random on the same episodes."""
+    random, greedy, epsilon = results["random"], results["greedy"], results["epsilon 0.05"]
+    # on these episodes random scores SR 0.37, SPL 0.09; HIEM over training seeds 0, 1, 2 (and seed 0 again after
+    # the by-hand gradient step changed the rounding): greedy SR 0.83, 0.67, 0.63 (0.60), SPL 0.55, 0.51, 0.31
+    # (0.40); at epsilon 0.05 SR 0.97, 0.90, 0.90 (0.90)
+    assert epsilon["success_rate"] >= max(0.8, random["success_rate"] + 0.4)
+    assert greedy["success_rate"] >= random["success_rate"] + 0.15
+    assert greedy["spl"] >= random["spl"] + 0.15
+
+
+def test_hiem_finds_one_studio_target() -> None:
+    # the studio's music player in 200-step episodes, the quickstart's task: random finds the television
+    # from almost anywhere (SR 0.83 on 30 episodes), the music player in about a third of them
+    results = studio_search(seed=0)
+    print({name: {k: round(r[k], 2) for k in ("success_rate", "spl", "avg_steps")} for name, r in results.items()})
+    assert_finds_the_music_player(results)
