@@ -16,7 +16,7 @@ import torch as th
 
 from hiem_sb3 import reproduce
 from hiem_sb3.reproduce import FIGURE_METHODS, FULL, HDQN_PARTS, LAPTOP, PAPER, QUICK
-from hiem_sb3.reproduce.settings import _clean
+from hiem_sb3.reproduce.settings import _clean, _rows
 
 pytest.importorskip("hiem_envs")
 
@@ -288,6 +288,49 @@ def test_the_replay_holds_buffer_size_transitions_in_all() -> None:
         model = reproduce.build_model(spec, QUICK, venv)
         assert model.replay_buffer.buffer_size * QUICK.n_envs == QUICK.buffer_size, key
         venv.close()
+
+
+def test_the_paper_budget_carries_the_authors_settings() -> None:
+    from hiem_sb3.common.optim import FlatRMSprop
+    from hiem_sb3.common.replay_ratio import replay_ratio
+
+    p = PAPER
+    assert (p.buffer_size, p.dqn_buffer_size, p.batch_size, p.learning_rate) == (10_000, 10_000, 64, 1e-4)
+    assert (p.replay_ratio, p.target_update_interval, p.max_episode_steps) == (0.64, 100_000, 500)
+    assert (p.alpha_warmup_episodes, p.decay_episodes, p.eval_epsilon, p.n_eval_episodes) == (100, 10_000, 0.1, 100)
+    # the curve: SR and SPL on the 100 fixed episodes every 10,000 episodes (not frames)
+    assert (p.eval_freq, p.eval_freq_episodes, p.n_curve_episodes) == (0, 10_000, 100)
+    settings = replace(p, recipe="paper", scene="studio")  # the studio builds faster; the rest is the paper's
+    venv = reproduce.make_vec(settings, p.methods["hiem"], p.n_envs, seed=0)
+    for key in ("proxy", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem"):
+        m = reproduce.build_model(p.methods[key], settings, venv)
+        assert replay_ratio(m.batch_size, m.gradient_steps, m.train_freq.frequency, m.n_envs) == 0.64, key
+        assert (m.buffer_size, m.batch_size, m.learning_rate, m.target_update_interval) == (10_000, 64, 1e-4, 100_000)
+        assert (m.gamma, m.max_grad_norm, m.max_option_steps, m.tau) == (0.99, 40.0, 25, 1.0), key
+        assert all(isinstance(o, FlatRMSprop) for o in m.policy.optimizers()), key
+        # epsilon 1 -> 0.1 over 10,000 episodes for the extrinsic low level; high level and proxy at 0.1
+        assert m.exploration_fraction is None and m._epsilon_at_episode(10_000) == pytest.approx(0.1), key
+        assert m._epsilon_at_episode(0) == 1.0 and m.proxy_exploration_rate == 0.1, key
+        assert m.high_exploration_rate == (1.0 if key == "proxy" else 0.1), key  # the stage picks at random
+        if key in ("hiem", "hiem-term"):  # alpha 1 for 100 episodes, then to 0 over 10,000
+            assert m.alpha_fraction is None and m._alpha_at_episode(100) == 1.0, key
+            assert m._alpha_at_episode(5_100) == pytest.approx(0.5) and m._alpha_at_episode(10_100) == 0.0, key
+    venv.close()
+
+
+def test_the_curve_is_taken_every_so_many_episodes_and_written_as_it_grows(tmp_path: Path) -> None:
+    from hiem_sb3.common.evaluation import make_episodes
+
+    settings = replace(QUICK, eval_freq=0, eval_freq_episodes=2, methods=_rows(1200))  # the proxy: 400 frames
+    env = reproduce.make_env(settings, "hiem")
+    episodes = make_episodes(env, 3, settings.episodes_seed)
+    env.close()
+    result = reproduce.run_method("proxy", settings, tmp_path, episodes)
+    curve = result["curve"]
+    assert len(curve) >= 2 and [point["episodes"] // 2 for point in curve] == list(range(1, len(curve) + 1))
+    assert all(point["wall_s"] > 0 for point in curve)
+    lines = (tmp_path / "methods" / "proxy" / "seed0" / "curve.jsonl").read_text().splitlines()
+    assert [json.loads(line) for line in lines] == curve
 
 
 def test_vec_history_stacks_as_wrap_history() -> None:

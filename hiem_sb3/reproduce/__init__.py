@@ -32,10 +32,11 @@ once its stage (same seed) is done; ``--methods hiem`` brings its stages along.
 the authors' replay ratio 0.64; the stages keep the authors' proportions 1 : 2 : 3 and every
 other learned row gets the HIEM stage's budget.
 
-- ``paper``: the authors' episode counts: proxy 100,000, h-DQN 200,000, HIEM (and the other
-  rows) 300,000 episodes; training stops on the episode count (frames capped at 500 per episode),
-  with their schedules (alpha and epsilon over 10,000 episodes), learning rate 1e-4 and target
-  copies every 100,000 frames.
+- ``paper``: the authors' settings: proxy 100,000, h-DQN 200,000, HIEM (and the other rows)
+  300,000 episodes, training stopping on the episode count (frames capped at 500 per episode);
+  their schedules (alpha and epsilon over 10,000 episodes), replay 10,000, learning rate 1e-4 and
+  target copies every 100,000 frames; a learning-curve point on the 100 fixed episodes every
+  10,000 episodes. :data:`PAPER`'s comment lists them, and where and why it departs from them.
 - ``laptop`` (default): the whole table (every row, 3 seeds, ``--jobs 2``) in about 35 minutes
   on 2 cores: see :data:`LAPTOP` for the frames, episodes and the measured times.
 - ``quick`` (``--quick``): the CI smoke test: the studio, 400 frames per row, 4 envs, one seed,

@@ -159,11 +159,13 @@ class CurveCallback(ObjectSearchEvalCallback):
     started afresh with the callback, and rewritten with the restored points on a resume.
 
     :param eval_env: a VecEnv of ``len(episodes)`` sub-envs (or fewer: played in chunks)
-    :param eval_freq: frames between evaluations
+    :param eval_freq: frames between evaluations (unless ``eval_freq_episodes``)
     :param episodes: the fixed curve episodes
     :param exploration_rate: evaluation epsilon (alpha 0, :func:`evaluation_alpha`)
     :param log_path: folder of ``evaluations.json`` and ``curve.jsonl``
     :param max_episodes: training episode budget (0: none)
+    :param eval_freq_episodes: evaluate every this many finished training episodes instead (0: every
+        ``eval_freq`` frames)
     """
 
     def __init__(
@@ -174,6 +176,7 @@ class CurveCallback(ObjectSearchEvalCallback):
         exploration_rate: float,
         log_path: Path,
         max_episodes: int = 0,
+        eval_freq_episodes: int = 0,
     ) -> None:
         super().__init__(
             eval_env,
@@ -185,7 +188,9 @@ class CurveCallback(ObjectSearchEvalCallback):
             verbose=0,
         )
         self.max_episodes = int(max_episodes)
+        self.eval_freq_episodes = int(eval_freq_episodes)
         self.n_episodes = 0
+        self._last_eval_episodes = 0
         self.start = time.perf_counter()
         self.eval_wall = 0.0
         self.curve: list[dict[str, Any]] = []
@@ -210,7 +215,13 @@ class CurveCallback(ObjectSearchEvalCallback):
 
         :param init: the run's stage init record (kept with the checkpoint, for the result)
         """
-        return {"curve": self.curve, "n_episodes": self.n_episodes, "train_wall": self.train_wall(), "init": init}
+        return {
+            "curve": self.curve,
+            "n_episodes": self.n_episodes,
+            "last_eval_episodes": self._last_eval_episodes,
+            "train_wall": self.train_wall(),
+            "init": init,
+        }
 
     def set_extra_state(self, state: dict[str, Any]) -> dict[str, Any] | None:
         """Restore :meth:`extra_state` (and ``curve.jsonl``, to its points); returns the run's ``init`` record.
@@ -219,6 +230,7 @@ class CurveCallback(ObjectSearchEvalCallback):
         """
         self.curve = list(state["curve"])
         self.n_episodes = int(state["n_episodes"])
+        self._last_eval_episodes = int(state.get("last_eval_episodes", 0))
         self.start, self.eval_wall = time.perf_counter() - float(state["train_wall"]), 0.0
         self._write_curve_file()
         init: dict[str, Any] | None = state["init"]
@@ -231,7 +243,14 @@ class CurveCallback(ObjectSearchEvalCallback):
         keep_going = super()._on_step()
         return keep_going and not self.out_of_episodes()
 
+    def _should_evaluate(self) -> bool:
+        if self.eval_freq_episodes > 0:
+            return self.n_episodes - self._last_eval_episodes >= self.eval_freq_episodes
+        return super()._should_evaluate()
+
     def _evaluate(self) -> dict[str, Any]:
+        if self.eval_freq_episodes > 0:
+            self._last_eval_episodes = self.n_episodes - self.n_episodes % self.eval_freq_episodes
         wall = self.train_wall()
         start = time.perf_counter()
         assert self.episodes is not None
@@ -440,6 +459,7 @@ def run_method(
             settings.eval_epsilon,
             folder,
             max_episodes=spec.episodes,
+            eval_freq_episodes=settings.eval_freq_episodes,
         )
         start_frames = 0
         if checkpoint is not None:

@@ -111,7 +111,9 @@ class Settings:
     :param episodes_seed: seed of the fixed evaluation episodes
     :param n_eval_episodes: number of fixed evaluation episodes (the paper: 100)
     :param n_curve_episodes: episodes of each learning-curve evaluation (the first ones of the fixed list)
-    :param eval_freq: env frames between learning-curve evaluations
+    :param eval_freq: env frames between learning-curve evaluations (unless ``eval_freq_episodes``)
+    :param eval_freq_episodes: finished training episodes (all envs together) between learning-curve
+        evaluations instead, as the authors counted (0: every ``eval_freq`` frames)
     :param eval_epsilon: the table's evaluation (the authors' protocol): ``deterministic=False``
         with this epsilon at both levels (0.1) and alpha 0 for the HIEM variants whose alpha is
         scheduled; :data:`PROTOCOLS` adds greedy and epsilon 0.05 beside it. A2C samples its policy
@@ -151,6 +153,7 @@ class Settings:
     n_eval_episodes: int = 100
     n_curve_episodes: int = 50
     eval_freq: int = 90_000
+    eval_freq_episodes: int = 0
     eval_epsilon: float = 0.1
     max_episode_steps: int = 500
     n_envs: int = 64
@@ -249,20 +252,59 @@ def _rows(frames: int, episodes: int = 0) -> dict[str, MethodSpec]:
 #: it now trains at 4-7k): the 2 hours would now hold about 3 times the frames.
 LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 
-#: The paper's budget: the authors' episode counts (proxy 100k, h-DQN 200k, HIEM 300k episodes;
-#: every other learned row the HIEM stage's 300k), training stopping on the episode count (frames
-#: capped at 500 per episode), and their schedules (alpha and epsilon over 10,000 episodes),
-#: learning rate 1e-4 and target copies every 100,000 frames. At ~400 frames per episode that is
-#: ~1.2e8 frames for the HIEM stage alone: about 5 hours per run at HIEM's 7k frames/s on one
-#: core, so the whole table (26 runs, the slower A2C among them) takes several days on 2 cores.
+#: The paper's budget, the authors' settings (as their public code, Xin-Ye-1/HIEM, has them): proxy
+#: 100,000, h-DQN 200,000 and HIEM 300,000 episodes (every other learned row the HIEM stage's 300,000),
+#: training stopping on the episode count (frames only a cap, 500 per episode); episodes of 500 steps;
+#: replay 10,000 transitions (the efficient recipe's DQN keeps its 200,000); batch 64; RMSProp at
+#: 1e-4; the replay ratio 0.64 (one batch of 64 per network every 100 frames); target copies every
+#: 100,000 frames; gamma 0.99; gradient norm clipped at 40; options of at most 25 steps; epsilon
+#: 1 -> 0.1 over 10,000 episodes for the extrinsic low level, a constant 0.1 for the high level and
+#: the proxy; alpha 1 for 100 episodes, then down to 0 over 10,000; the HIEM rows start from every
+#: h-DQN variable but the extrinsic low level and the termination head, proxy frozen
+#: (:data:`HDQN_PARTS`); evaluation at epsilon 0.1 at both levels and alpha 0 on 100 fixed starts,
+#: and a learning-curve point (SR, SPL, frames, episodes, training wall time) on the same 100 every
+#: 10,000 episodes. With ``--recipe paper`` the learned rows follow the
+#: authors' rules too (the default recipe, ``efficient``, adds its remedies).
+#:
+#: Departures from the authors, and why:
+#:
+#: - the scene: ``ObjectSearch-v0``'s procedural apartment, one house of 6 targets and 41 labels, not
+#:   4 House3D houses x 6 targets and 78 labels: SUNCG's scenes are gone since 2019;
+#: - perception: ground-truth segmentation and depth rendered at 32 x 32 and pooled to the authors'
+#:   10 x 10 maps (theirs: 600 x 450 images downsampled to 10 x 10), ``resolution`` 32 being the
+#:   packaged perception model's;
+#: - 64 envs stepped together (``n_envs``) for throughput: the replay ratio is the authors', but the
+#:   updates come as 16 batches per network every 25 steps (1,600 frames) instead of one every 100
+#:   frames, a target copy every 1,562 steps (99,968 frames), the replay a ring of 156 transitions per
+#:   env (9,984 in all), and the episode-counted schedules count the episodes of all envs together;
+#: - 128 units per layer (``hidden``; the authors' 256): the updates are ~70% of a frame's time and
+#:   the cost of their first layers grows with the width, so 256 would make a run of several days
+#:   about 1.7 times as long (an estimate);
+#: - the first ``learning_starts`` = 5,000 frames act at random at every level, to fill the replay
+#:   before the first update (the authors' warm-up is not known);
+#: - RMSProp is torch's (``alpha`` 0.99, ``eps`` 1e-8); the authors' was TensorFlow 1's, whose defaults
+#:   are 0.9 and 1e-10 (the values they passed are not known);
+#: - the proxy stage approximates the authors' approach task ("every label a target") by an h-DQN
+#:   whose high level picks uniformly among the valid sub-goals, without their optional curriculum;
+#: - DQN and OC decay epsilon 1 -> 0.1 over the first 10% of their frames (``exploration_fraction``)
+#:   and A3C is SB3's synchronous A2C: the authors' code gives the settings of the HIEM stages only.
+#:
+#: At ~400 frames per episode the HIEM stage alone is ~1.2e8 frames: about 5 hours per run at HIEM's
+#: 7k frames/s on one core, so the whole table (26 runs, the slower A2C among them) takes several days
+#: on 2 cores. A checkpoint (every 1,000,000 frames, ``--resume``) takes about 95 MB.
 PAPER = replace(
     LAPTOP,
     budget="paper",
     learning_rate=1e-4,
+    buffer_size=10_000,
+    dqn_buffer_size=10_000,
     target_update_interval=100_000,
     decay_episodes=10_000,
-    eval_freq=2_000_000,
+    eval_freq=0,
+    eval_freq_episodes=10_000,
+    n_curve_episodes=100,
     progress_freq=1_000_000,
+    checkpoint_freq=1_000_000,
     methods=_rows(300_000 * 500, episodes=300_000),
 )
 
