@@ -531,3 +531,33 @@ def test_predict_takes_the_reference_actions(deterministic: bool) -> None:
         for mine, theirs in zip(state, ref_state, strict=True):
             np.testing.assert_array_equal(mine, theirs)
         obs, _, starts, _ = env.step(actions)
+
+
+def test_kept_reduced_maps_are_those_of_the_whole_history() -> None:
+    """The training loop reduces only each new frame; after pushes, episode starts, an update of the
+    weights and a state it did not make, its maps are those of reducing the whole history."""
+    from hiem_sb3.hiem.acting import ReducedMaps, push, reduce_frames
+
+    model = vec_model()
+    reduce = model.policy.high.reduce
+    rng = np.random.default_rng(0)
+    kept, state = ReducedMaps(), model.initial_state(3)
+    for step in range(12):
+        seg = rng.integers(0, 256, size=state.seg[:, 0].shape, dtype=np.uint8)
+        frame = state_frame(seg, rng)
+        starts = rng.random(3) < 0.3 if step else np.ones(3, dtype=bool)
+        before, state = state, push(state, frame, seg.sum(axis=(1, 2)) > 0, starts)
+        if step == 6:
+            with th.no_grad():
+                reduce.weight.add_(0.1)  # an update
+        if step == 9:
+            before = copy.deepcopy(before)  # a state from elsewhere (a load, a reset)
+        maps = kept.update(reduce, before, state, frame, starts)
+        whole = reduce_frames(reduce, state.seg, th.device("cpu")).view(3, -1)
+        th.testing.assert_close(maps, whole, rtol=0, atol=0)
+
+
+def state_frame(seg: np.ndarray, rng: np.random.Generator) -> Any:
+    from hiem_sb3.common.buffers import HIEMFrame
+
+    return HIEMFrame(seg, rng.integers(0, 256, size=seg.shape[:3], dtype=np.uint8), np.full(len(seg), SOFA))

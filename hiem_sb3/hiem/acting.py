@@ -22,6 +22,7 @@ import torch as th
 from hiem_sb3.common.buffers import HIEMFrame, unit_float
 from hiem_sb3.common.frames import push_frame
 from hiem_sb3.common.subgoals import appeared_subgoals, subgoal_shares, subgoal_thresholds, valid_subgoal_mask
+from hiem_sb3.hiem import fused
 from hiem_sb3.hiem.policies import HIEMPolicy, masked_argmax
 
 
@@ -78,6 +79,64 @@ def push(state: HIEMState, frame: HIEMFrame, visible: np.ndarray, starts: np.nda
     return HIEMState(*push_frame(state, frame, visible, starts))
 
 
+def reduce_frames(reduce: th.nn.Linear, seg: np.ndarray, device: th.device) -> th.Tensor:
+    """The high level's 1x1 convolution of uint8 label maps: ``(n, F, r, r, L)`` -> ``(n, F, r r)``.
+
+    :param reduce: the high level's ``reduce`` layer (one output)
+    :param seg: label maps as the buffer stores them (share x 255)
+    :param device: torch device of the result
+    """
+    n, frames, n_labels = seg.shape[0], seg.shape[1], seg.shape[-1]
+    rows = unit_float(seg, device).view(-1, n_labels)
+    return th.mv(rows, reduce.weight[0]).add_(reduce.bias).view(n, frames, -1)
+
+
+class ReducedMaps:
+    """The training loop's reduced label maps (:func:`reduce_frames`), kept from step to step.
+
+    The 1x1 convolution acts on each frame alone, so each step reduces only its new frame and rolls
+    the maps as :func:`push` rolls the frames; the whole history is reduced again when the weights
+    changed (after an update) or the state is not the one the maps were made for. The result is
+    that of reducing the whole history each step.
+    """
+
+    def __init__(self) -> None:
+        self.maps: th.Tensor | None = None  # (n, T, r r)
+        self.weights: th.Tensor | None = None  # the reduce layer's weight and bias they were made with
+        self.seg: np.ndarray | None = None  # the history (uint8) they belong to
+
+    def update(
+        self, reduce: th.nn.Linear, before: HIEMState, after: HIEMState, frame: HIEMFrame, starts: np.ndarray
+    ) -> th.Tensor:
+        """The reduced maps of ``after`` (``before`` pushed by ``frame``), ``(n, T r r)``.
+
+        :param reduce: the high level's ``reduce`` layer
+        :param before: the state before the push
+        :param after: the state after it
+        :param frame: the pushed frame
+        :param starts: where it filled the whole history
+        """
+        device = reduce.weight.device
+        weights = th.cat([reduce.weight.detach().view(-1), reduce.bias.detach().view(-1)])
+        fresh = (
+            self.maps is None
+            or self.weights is None
+            or before.seg is not self.seg
+            or self.maps.shape[0] != after.seg.shape[0]
+            or not th.equal(weights, self.weights)
+        )
+        if fresh:
+            maps = reduce_frames(reduce, after.seg, device)
+        else:
+            assert self.maps is not None
+            new = reduce_frames(reduce, frame.seg[:, None], device)
+            maps = th.cat([self.maps[:, 1:], new], dim=1)
+            rows = th.as_tensor(np.flatnonzero(starts), device=device)
+            maps[rows] = new[rows]
+        self.maps, self.weights, self.seg = maps, weights.clone(), after.seg
+        return maps.view(maps.shape[0], -1)
+
+
 @dataclass(frozen=True, eq=False)
 class OptionHierarchy:
     """The acting hierarchy of one HIEM model: its networks and its option rules.
@@ -108,6 +167,12 @@ class OptionHierarchy:
     max_option_steps: int
     exclude_reached: bool
     use_termination: bool
+    maps: ReducedMaps | None = None
+
+    @property
+    def by_hand(self) -> bool:
+        """Whether the networks are the standard ones, evaluated here by :mod:`hiem_sb3.hiem.fused`'s code."""
+        return fused.standard_networks(self.policy)
 
     def valid_mask(self, visible: np.ndarray, shares: np.ndarray) -> np.ndarray:
         """Valid sub-goals: visible in the frame history (+ "random"), less the reached ones if
@@ -180,19 +245,26 @@ class OptionHierarchy:
         """
         high_epsilon = epsilon if high_epsilon is None else high_epsilon
         n = shares.shape[0]
-        state = push(state, frame, shares > 0, np.asarray(episode_start, dtype=bool))
+        starts = np.asarray(episode_start, dtype=bool)
+        before, state = state, push(state, frame, shares > 0, starts)
         subgoal, option_steps = state.subgoal, state.option_steps
         valid = self.valid_mask(state.visible, shares)
         running = subgoal >= 0
         reached, _, forced = self.forced_end(shares, subgoal, option_steps, state.visible)
         ended = running & forced
-        seg, depth = unit_float(state.seg, self.device), unit_float(state.depth, self.device)
+        depth = unit_float(state.depth, self.device)
         target = th.as_tensor(frame.target, device=self.device)
+        by_hand = self.by_hand
+        seg = None if by_hand else unit_float(state.seg, self.device)
 
         need_high = (~running | ended).any() or (self.use_termination and running.any())
         if need_high:
             with th.no_grad():
-                q_high, beta = self.policy.high(seg, depth, target)
+                if by_hand:
+                    maps = self._reduced_maps(before, state, frame, starts)
+                    q_high, beta = fused.high_heads(self.policy.high, maps, depth.view(n, -1), target)
+                else:
+                    q_high, beta = self.policy.high(seg, depth, target)
             if self.use_termination:
                 beta_sg = beta[th.arange(n), th.as_tensor(np.maximum(subgoal, 0))].cpu().numpy()
                 fire = beta_sg > 0.5 if deterministic else np.random.rand(n) < beta_sg
@@ -215,10 +287,26 @@ class OptionHierarchy:
         state.episode_steps[:] += 1
         return actions, state, valid
 
+    def _reduced_maps(self, before: HIEMState, after: HIEMState, frame: HIEMFrame, starts: np.ndarray) -> th.Tensor:
+        """The high level's reduced maps of ``after``'s history ``(n, T r r)`` (kept by :attr:`maps` if set)."""
+        reduce = self.policy.high.reduce
+        if self.maps is None:
+            maps = reduce_frames(reduce, after.seg, self.device)
+            return maps.view(maps.shape[0], -1)
+        return self.maps.update(reduce, before, after, frame, starts)
+
+    def _channel(self, state: HIEMState, rows: np.ndarray) -> th.Tensor:
+        """The running sub-goal's label channel of the history ``(len(rows), T r r)``, from the uint8
+        frames (the same numbers as :meth:`HIEMPolicy.subgoal_channel` of the float ones)."""
+        labels = np.asarray([*self.subgoal_label_ids, 0], dtype=np.int64)[state.subgoal[rows]]  # "random": 0
+        channel = unit_float(state.seg[rows, ..., labels], self.device).view(len(rows), -1)
+        is_object = th.as_tensor(state.subgoal[rows] != self.random_subgoal, device=self.device)
+        return channel * is_object.to(channel.dtype).view(-1, 1)
+
     def low_level_actions(
         self,
         state: HIEMState,
-        seg: th.Tensor,
+        seg: th.Tensor | None,
         depth: th.Tensor,
         target: th.Tensor,
         deterministic: bool,
@@ -229,7 +317,8 @@ class OptionHierarchy:
         """The low level's atomic action per env for its running sub-goal.
 
         :param state: the hierarchy, sub-goals chosen
-        :param seg: its frame history as floats in [0, 1]
+        :param seg: its frame history as floats in [0, 1] (None: the networks are evaluated by hand,
+            on the sub-goal channels of the uint8 history)
         :param depth: its depth history as floats in [0, 1]
         :param target: the target label per env
         :param deterministic: greedy, with the proxy where alpha > 0.5; the "random" sub-goal acts
@@ -249,18 +338,22 @@ class OptionHierarchy:
             explore = np.random.rand(n) < rate
         is_random = state.subgoal == self.random_subgoal
         actions = np.random.randint(n_actions, size=n)
-        channel = self.policy.subgoal_channel(seg, subgoal)
+        channel = None if seg is None else self.policy.subgoal_channel(seg, subgoal)
         with th.no_grad():
-            proxy_rows = np.flatnonzero(use_proxy & ~explore & ~is_random)
-            if proxy_rows.size:
-                rows = th.as_tensor(proxy_rows)
-                q = self.policy.proxy(channel[rows], depth[rows])
-                actions[proxy_rows] = q.argmax(dim=1).cpu().numpy()
-            low_rows = np.flatnonzero(~use_proxy & ~explore & ~is_random)
-            if low_rows.size:
-                rows = th.as_tensor(low_rows)
-                q = self.policy.low(channel[rows], depth[rows], target[rows])
-                actions[low_rows] = q.argmax(dim=1).cpu().numpy()
+            for net, picked, with_target in (
+                (self.policy.proxy, use_proxy & ~explore & ~is_random, False),
+                (self.policy.low, ~use_proxy & ~explore & ~is_random, True),
+            ):
+                rows_np = np.flatnonzero(picked)
+                if not rows_np.size:
+                    continue
+                rows = th.as_tensor(rows_np, device=self.device)
+                if channel is None:
+                    inputs = (self._channel(state, rows_np), depth[rows].view(len(rows_np), -1))
+                    q = fused.low_q(net, *inputs, target[rows] if with_target else None)
+                else:
+                    q = net(channel[rows], depth[rows], *((target[rows],) if with_target else ()))
+                actions[rows_np] = q.argmax(dim=1).cpu().numpy()
         if deterministic:
             # the "random" sub-goal stays random, but reproducibly so for a given state
             for i in np.flatnonzero(is_random):

@@ -30,6 +30,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import shared_history
+from hiem_sb3.common.networks import HighLevelNetwork, LowLevelNetwork
 from hiem_sb3.hiem.losses import (
     batch_target,
     chosen,
@@ -89,21 +90,56 @@ def _all_or_none_learn(module: nn.Module) -> bool:
     return len(flags) <= 1
 
 
+def standard_networks(policy: Any) -> bool:
+    """Whether a HIEM policy's networks are :class:`HighLevelNetwork` and :class:`LowLevelNetwork`
+    in float32, which this module's code evaluates.
+
+    :param policy: a :class:`~hiem_sb3.hiem.policies.HIEMPolicy`
+    """
+    nets = (policy.high, policy.low, policy.proxy)
+    return (
+        type(nets[0]) is HighLevelNetwork
+        and all(type(net) is LowLevelNetwork for net in nets[1:])
+        and all(p.dtype == th.float32 for net in nets for p in net.parameters())
+    )
+
+
 def supports(model: Any) -> bool:
     """Whether :func:`gradient_step` can update ``model`` (otherwise its autograd path does).
 
-    It needs float32 networks of the standard layout, each learning or frozen as a whole.
+    It needs :func:`standard_networks`, each learning or frozen as a whole.
 
     :param model: a :class:`~hiem_sb3.HIEM`
     """
     policy = model.policy
-    nets = [policy.high, policy.low, policy.proxy]
-    return (
-        all(_all_or_none_learn(net) for net in nets)
-        and all(p.dtype == th.float32 for net in nets for p in net.parameters())
-        and type(policy.high).__name__ == "HighLevelNetwork"
-        and all(type(net).__name__ == "LowLevelNetwork" for net in nets[1:])
+    return standard_networks(policy) and all(_all_or_none_learn(n) for n in (policy.high, policy.low, policy.proxy))
+
+
+def high_heads(high: Any, maps: th.Tensor, depth: th.Tensor, target: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """Q_h and the termination probabilities ``(n, G)`` of a :class:`HighLevelNetwork` from reduced maps.
+
+    :param high: the network
+    :param maps: ``(n, T r r)`` its reduced label maps (:meth:`HighLevelNetwork.reduce_maps`)
+    :param depth: ``(n, T r r)``
+    :param target: ``(n,)`` target ids
+    """
+    features = _trunk(high, maps, depth, target).features
+    heads = linear(
+        features, th.cat([high.q_head.weight, high.term_head.weight]), th.cat([high.q_head.bias, high.term_head.bias])
     )
+    n_subgoals = high.q_head.weight.shape[0]
+    return heads[:, :n_subgoals], th.sigmoid(heads[:, n_subgoals:])
+
+
+def low_q(net: Any, channel: th.Tensor, depth: th.Tensor, target: th.Tensor | None) -> th.Tensor:
+    """Q over atomic actions ``(n, A)`` of a :class:`LowLevelNetwork` (Q_l^e with ``target``, the proxy without).
+
+    :param net: the network
+    :param channel: ``(n, T r r)`` the sub-goal's label channel
+    :param depth: ``(n, T r r)``
+    :param target: ``(n,)`` target ids, or None for the proxy
+    """
+    return linear(_trunk(net, channel, depth, target).features, net.q_head.weight, net.q_head.bias)
 
 
 class _Trunk(NamedTuple):
@@ -408,4 +444,4 @@ def _high_backward(
     _set_grad(high.reduce.bias, d_maps.sum().view(1))
 
 
-__all__ = ["gradient_step", "supports"]
+__all__ = ["gradient_step", "high_heads", "linear", "low_q", "standard_networks", "supports"]

@@ -454,6 +454,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self._option_successes: deque[bool] = deque(maxlen=1000)
         self._subgoal_counts = np.zeros(self.n_subgoals, dtype=np.int64)
         self._n_calls = 0
+        self._reduced_maps = acting.ReducedMaps()  # the training loop's, kept from step to step
 
     def _alpha_at(self, progress_remaining: float) -> float:
         """alpha of the step schedule at ``progress_remaining`` (a fraction None decays over all of ``learn``)."""
@@ -488,8 +489,11 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         # Roll the history by one frame; an episode's first frame fills the whole history.
         return acting.push(state, frame, visible, starts)
 
-    def _hierarchy(self) -> OptionHierarchy:
-        """The acting hierarchy with this model's networks and current option rules."""
+    def _hierarchy(self, maps: acting.ReducedMaps | None = None) -> OptionHierarchy:
+        """The acting hierarchy with this model's networks and current option rules.
+
+        :param maps: the reduced maps kept from step to step (the training loop's), or None
+        """
         return OptionHierarchy(
             policy=self.policy,
             device=self.device,
@@ -502,6 +506,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             max_option_steps=self.max_option_steps,
             exclude_reached=self.exclude_reached,
             use_termination=self.use_termination,
+            maps=maps,
         )
 
     def _valid_mask(self, visible: np.ndarray, shares: np.ndarray) -> np.ndarray:
@@ -545,7 +550,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         """
         frame, shares = self._frame(obs)
         stats = OptionRecord(self._option_lengths, self._option_successes, self._subgoal_counts) if record else None
-        actions, state, self._last_valid = self._hierarchy().step(
+        hierarchy = self._hierarchy(getattr(self, "_reduced_maps", None) if record else None)
+        actions, state, self._last_valid = hierarchy.step(
             frame, shares, state, episode_start, deterministic, epsilon, alpha, stats, high_epsilon, proxy_epsilon
         )
         return actions, state
@@ -932,7 +938,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
     # --------------------------------------------------------------- save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_last_valid", "_learner", "_due_target_updates"]
+        return [*super()._excluded_save_params(), "_last_valid", "_learner", "_due_target_updates", "_reduced_maps"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [
