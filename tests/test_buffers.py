@@ -135,7 +135,8 @@ def test_observed_returns_are_written_when_an_episode_ends() -> None:
         add_step(buffer, [50 + t, 150 + t], [51 + t, 151 + t], [0, 0], [0.0, 0.0], False)
     np.testing.assert_array_equal(buffer.returns[8:11], 0.0)
     batch = buffer.sample(64)
-    assert batch.returns.shape == (64,) and float(batch.returns.max()) <= 1.0
+    assert batch.returns.shape == (64,)
+    assert set(np.round(batch.returns.numpy(), 5)) <= set(np.round(buffer.returns[:11].ravel(), 5))  # stored ones
 
 
 def test_sample_ahead_draws_the_batches_of_a_loop() -> None:

@@ -61,9 +61,12 @@ def test_dqn_with_two_training_envs(tmp_path: Any) -> None:
     eval_env = _env()
     model = _dqn(train_env)
     capture = _capture(model)
+    # at epsilon 0.5 the evaluations find the TV now and then (greedy, so early, never): SR and SPL differ
     callback = ObjectSearchEvalCallback(
-        eval_env, eval_freq=100, n_eval_episodes=4, best_model_save_path=tmp_path / "best", log_path=tmp_path / "log"
-    )
+        eval_env, eval_freq=100, n_eval_episodes=4, best_model_save_path=tmp_path / "best", log_path=tmp_path / "log",
+        deterministic=False, exploration_rate=0.5,
+    )  # fmt: skip
+    np.random.seed(0)  # SB3's epsilon-greedy draws from numpy's global generator
     model.learn(300, callback=callback)
 
     # eval_freq counts environment steps, so 2 envs still evaluate at 100, 200, 300
@@ -71,7 +74,8 @@ def test_dqn_with_two_training_envs(tmp_path: Any) -> None:
     evals = [(step, row) for step, row in capture.rows if EVAL_KEYS <= set(row)]
     assert [step for step, _ in evals] == [100, 200, 300]
     for (_, row), entry in zip(evals, callback.evaluations, strict=True):
-        assert row["eval/spl"] == pytest.approx(entry["spl"]) and 0.0 <= row["eval/success_rate"] <= 1.0
+        assert row["eval/spl"] == pytest.approx(entry["spl"])
+        assert row["eval/success_rate"] == pytest.approx(entry["success_rate"]) != entry["spl"]
     assert callback.best_spl == max(e["spl"] for e in callback.evaluations)
     assert callback.episodes is not None and len(callback.episodes) == 4
 

@@ -105,7 +105,7 @@ def test_vec_env_gives_the_same_result(studio_env: gym.Env) -> None:
 
 def test_random_on_tiny_room(tiny: gym.Env) -> None:
     out = evaluate(RandomPolicy(tiny, seed=0), tiny, n_episodes=20, seed=0)
-    assert 0.0 < out["success_rate"] <= 1.0
+    assert out["success_rate"] == np.mean([e["success"] for e in out["episodes"]]) > 0.0
     assert out["spl"] < 1.0
     assert out["avg_steps"] > out["avg_min_steps"]
     again = evaluate(RandomPolicy(tiny, seed=0), tiny, n_episodes=20, seed=0)

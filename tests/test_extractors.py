@@ -105,6 +105,9 @@ def test_sb3_runs_on_tiny_room(algo: str) -> None:
     assert any(not th.equal(b, a) for b, a in zip(before, after, strict=True))  # the trunk trained
     eval_env = tiny(max_episode_steps=60)
     result = evaluate(model, eval_env, n_episodes=2, seed=0)
-    assert result["n_episodes"] == 2 and 0.0 <= result["spl"] <= 1.0
+    episodes = result["episodes"]
+    assert result["n_episodes"] == len(episodes) == 2
+    assert all(e["success"] or e["steps"] == 60 for e in episodes)  # each ran to success or to the limit
+    assert result["spl"] == pytest.approx(np.mean([e["success"] * e["min_steps"] / e["steps"] for e in episodes]))
     eval_env.close()
     venv.close()

@@ -376,8 +376,11 @@ def test_vec_env_two_envs() -> None:
     model = small_model(vec_env)
     model.learn(400)
     assert model.replay_buffer.n_envs == 2 and model.num_timesteps >= 400
-    mean_reward, _ = evaluate_policy(model, vec_env, n_eval_episodes=4, deterministic=True)
-    assert 0.0 <= mean_reward <= 1.0
+    rewards, lengths = evaluate_policy(
+        model, vec_env, n_eval_episodes=4, deterministic=True, return_episode_rewards=True
+    )
+    # greedy HIEM walks both envs' corridors to the sofa (measured: 4 of 4, in 12 steps each)
+    assert rewards == [1.0] * 4 and max(lengths) < 50  # type: ignore[operator]
     obs = vec_env.reset()
     actions, state = model.predict(obs, None, np.ones(2, bool), deterministic=True)
     assert actions.shape == (2,) and state.subgoal.shape == (2,)

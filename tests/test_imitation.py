@@ -256,7 +256,9 @@ def test_hierarchy_labels_are_the_teachers(one_thread: None) -> None:
     model = build_model(SETTINGS.methods["h-dqn"], SETTINGS, env, seed=0)
     part = HierarchyPart(model, env, "proxy", make_episodes(env, 50, 3), oracle_switch=False)
     data, stats = part.collect(300, 0.5, np.random.default_rng(0))
-    assert len(data) >= 300 and 0.0 <= stats["rollin_success_rate"] <= 1.0
+    assert len(data) >= 300 and stats["rollin_episodes"] > 0
+    successes = stats["rollin_success_rate"] * stats["rollin_episodes"]  # a count of whole episodes
+    assert successes == pytest.approx(round(successes))
     maps, nxt = part.roller.maps, env.unwrapped.grid.next_pose  # type: ignore[attr-defined]
     for i in range(0, len(data), 7):
         pose, k = int(data.poses[i, -1]), int(data.subgoals[i])

@@ -178,8 +178,17 @@ def test_vec_env_two_envs() -> None:
     obs = vec_env.reset()
     actions, state = model.predict(obs, deterministic=False)  # type: ignore[arg-type]
     assert actions.shape == (2,) and state.option.shape == (2,) and np.all(state.option >= 0)
-    mean_reward, _ = evaluate_policy(model, vec_env, n_eval_episodes=4, deterministic=False)  # type: ignore[arg-type]
-    assert isinstance(mean_reward, float) and 0.0 <= mean_reward <= 1.0
+    np.random.seed(0)  # the options' epsilon-greedy draws from numpy's global generator
+    rewards, lengths = evaluate_policy(
+        model,  # type: ignore[arg-type]
+        vec_env,
+        n_eval_episodes=4,
+        deterministic=False,
+        return_episode_rewards=True,
+    )
+    # reward 1 on success, which ends the episode; a failure runs to the 20-step limit (measured: 3 of 4 found)
+    assert len(rewards) == 4 and set(rewards) <= {0.0, 1.0} and sum(rewards) >= 1  # type: ignore[arg-type]
+    assert all(r == 1.0 or n == 20 for r, n in zip(rewards, lengths, strict=True))  # type: ignore[arg-type]
 
 
 class CapturingWriter(KVWriter):

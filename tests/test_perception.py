@@ -233,8 +233,16 @@ def test_missing_and_mismatched_checkpoints_are_clear(tmp_path: Path, tiny_ckpt:
 
 def test_evaluate_restores_the_training_mode(tiny_data: Path) -> None:
     model = PerceptionNet(_tiny_config(width=4)).train()
-    metrics = evaluate(model, load_split(tiny_data / "val.npz"))
-    assert model.training and 0.0 <= metrics["miou"] <= 1.0
+    split = load_split(tiny_data / "val.npz")
+    metrics = evaluate(model, split)
+    assert model.training
+    # scored in eval mode (batch norm on its running statistics, left as they were), whatever the mode it came in
+    assert metrics == evaluate(model.eval(), split)
+    seg, depth = predict_batch(model, split.rgb)  # the eval-mode predictions, scored here by hand
+    rmse = np.sqrt(np.mean((depth.astype(np.float64) - np.maximum(split.depth, 1e-3)) ** 2))
+    assert metrics["rmse"] == pytest.approx(rmse)
+    assert metrics["pixel_accuracy"] == pytest.approx(np.mean(seg == split.segmentation))
+    model.train()
     with pytest.raises(RuntimeError, match="eval mode"):
         model.predict(np.zeros((1, RES, RES, 3), dtype=np.uint8))
 

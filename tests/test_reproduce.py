@@ -90,15 +90,22 @@ def test_quick_runs_the_staged_pipeline_and_every_row_lands_in_the_table(quick_r
         assert per_seed["seed"] == 0 and per_seed["metrics"]["spl"] == row["metrics"]["spl"]
         assert row["metrics"]["success_rate_std"] is None  # one seed: no spread
         assert set(row["protocols"]) == {"authors", "greedy", "epsilon_0.05"}
-        for metrics in row["protocols"].values():
-            assert 0.0 <= metrics["spl"] <= metrics["success_rate"] <= 1.0
+        for name, metrics in row["protocols"].items():
+            own = per_seed["protocols"][name]  # one seed: the table's figures are its own
+            assert (metrics["success_rate"], metrics["spl"]) == (own["success_rate"], own["spl"]), name
+            successes = own["success_rate"] * own["n_episodes"]  # a count of whole episodes
+            assert successes == pytest.approx(round(successes)) and own["spl"] <= own["success_rate"], name
         assert per_seed["metrics"]["n_episodes"] == QUICK.n_eval_episodes
         if spec.timesteps:  # trained: checkpoint and learning curve against frames and wall time
             assert (out / "methods" / key / "seed0" / "model.zip").exists()
             # SB3 collects whole rollouts (train_freq steps of every env), so a run can pass its budget by one
             assert per_seed["timesteps"] >= spec.timesteps and row["curve"]
             assert row["curve"][-1]["timesteps"] <= per_seed["timesteps"]
-            assert all(c["wall_s"] > 0 and c["episodes"] >= 0 for c in row["curve"])
+            curve = row["curve"]  # frames, episodes and wall time grow from point to point
+            assert curve[0]["wall_s"] > 0 and curve[-1]["episodes"] <= per_seed["train_episodes"]
+            for field in ("timesteps", "episodes", "wall_s"):
+                values = [point[field] for point in curve]
+                assert values == sorted(values), (key, field)
             assert per_seed["train_wall_s"] > 0 and per_seed["train_episodes"] > 0
         assert row["perception"] == ("predicted" if spec.perception else "ground truth")
     for key in ["proxy", "h-dqn", *HIEM_FAMILY]:  # HIEM's option statistics, per stage

@@ -109,7 +109,10 @@ def test_every_algorithm_trains_evaluates_and_checkpoints(scene: Path, tmp_path:
     # progress: not a terminal here, so a line at each tenth of the frames instead of SB3's bar
     progress = re.findall(r"hiem-train: (\d+) / 100 frames \((\d+)%\)", capsys.readouterr().out)
     assert progress == ([(str(k), str(k)) for k in range(10, 101, 10)] if algo == "hiem" else [])
-    assert result["num_timesteps"] >= 100 and 0.0 <= result["metrics"]["success_rate"] <= 1.0
+    assert result["num_timesteps"] >= 100
+    final = result["evaluations"][-1]  # the result is the evaluation at the last frame
+    assert final["timesteps"] == result["num_timesteps"]
+    assert (result["metrics"]["success_rate"], result["metrics"]["spl"]) == (final["success_rate"], final["spl"])
     assert len(result["evaluations"]) >= 2  # ObjectSearchEvalCallback every 40 frames
     for name in ("model.zip", "best_model.zip", "result.json", "config.yml", "episodes.json"):
         assert (out / name).is_file(), name
