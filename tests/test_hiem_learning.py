@@ -64,11 +64,13 @@ def approach_rate(model: HIEM, use_proxy: bool, n_starts: int = 150, seed: int =
 
 
 def test_proxy_learns_to_approach_visible_objects() -> None:
-    # 8 shared envs at a replay ratio of 16. Measured over seeds 0, 1, 2: approach rate 0.58, 0.64,
-    # 0.69 against random's 0.47 (one env at train_freq=2 and a learning rate of 1e-3 gave 0.41-0.58)
+    # 8 shared envs at a replay ratio of 16. Measured over seeds 0, 1, 2: approach rate 0.55, 0.64,
+    # 0.67 against random's 0.47 with the hand-written gradient step (0.58, 0.64, 0.69 with autograd's,
+    # whose rounding differs); seed 1, the median, is the test's (one env at train_freq=2 and a
+    # learning rate of 1e-3 gave 0.41-0.58)
     model = HIEM(
         "CnnPolicy",
-        hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=0, env_kwargs={"scene": "studio"}),
+        hiem_make_vec_env("ObjectSearch-v0", n_envs=8, seed=1, env_kwargs={"scene": "studio"}),
         variant="hiem-low",  # the proxy acts all the time
         # the earlier option ends and proxy exploration (issue 11): with the authors' defaults
         # (options end on 4-frame invalidity, the proxy terminal only on reach, epsilon 0.1 for the
@@ -86,7 +88,7 @@ def test_proxy_learns_to_approach_visible_objects() -> None:
         buffer_size=10_000,  # in all: 1,250 per env
         learning_rate=5e-4,
         policy_kwargs={"net_arch": 64},
-        seed=0,
+        seed=1,
     )
     random_rate = approach_rate(model, use_proxy=False)
     model.learn(16_000)
