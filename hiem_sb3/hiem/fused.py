@@ -27,20 +27,17 @@ from typing import Any, NamedTuple
 
 import torch as th
 from torch import nn
-from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import shared_history
 from hiem_sb3.common.networks import HighLevelNetwork, LowLevelNetwork
 from hiem_sb3.hiem.losses import (
     batch_target,
-    chosen,
-    head_termination_loss,
+    head_termination_gap,
+    head_termination_value,
     intrinsic_target,
-    termination_loss,
+    termination_advantage,
     termination_weights,
-    weighted_mse,
 )
-from hiem_sb3.hiem.policies import masked_max
 
 
 def _onednn() -> Any:
@@ -63,8 +60,13 @@ def _onednn() -> Any:
 _ONEDNN: list[Any] = []  # [op or None] once looked up
 
 
+#: products of fewer multiply-adds than this go to ``addmm``: oneDNN's call costs about 12 us more
+SMALL_PRODUCT = 700_000
+
+
 def linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None, relu: bool = False) -> th.Tensor:
-    """``x @ weight.T + bias``, ReLU'd if asked: oneDNN's on the CPU where available, else ``addmm``.
+    """``x @ weight.T + bias``, ReLU'd if asked: oneDNN's on the CPU where available (for products
+    of at least :data:`SMALL_PRODUCT` multiply-adds), else ``addmm``.
 
     The operands may be transposed or strided views (as the backward pass's are); a strided weight
     is copied first.
@@ -77,7 +79,8 @@ def linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None, relu:
     if not _ONEDNN:
         _ONEDNN.append(_onednn())
     op = _ONEDNN[0]
-    if op is not None and x.device.type == "cpu" and x.dtype == th.float32:
+    big = x.shape[0] * x.shape[1] * weight.shape[0] >= SMALL_PRODUCT
+    if op is not None and big and x.device.type == "cpu" and x.dtype == th.float32:
         if not (weight.is_contiguous() or weight.t().is_contiguous()):
             weight = weight.contiguous()  # oneDNN takes a padded weight by a slow path (1000x)
         return op(x, weight, bias, "relu" if relu else "none", [], "")
@@ -92,15 +95,16 @@ def _all_or_none_learn(module: nn.Module) -> bool:
 
 def standard_networks(policy: Any) -> bool:
     """Whether a HIEM policy's networks are :class:`HighLevelNetwork` and :class:`LowLevelNetwork`
-    in float32, which this module's code evaluates.
+    in float32, which this module's code evaluates (cheap enough to ask at every step).
 
     :param policy: a :class:`~hiem_sb3.hiem.policies.HIEMPolicy`
     """
     nets = (policy.high, policy.low, policy.proxy)
     return (
         type(nets[0]) is HighLevelNetwork
-        and all(type(net) is LowLevelNetwork for net in nets[1:])
-        and all(p.dtype == th.float32 for net in nets for p in net.parameters())
+        and type(nets[1]) is LowLevelNetwork
+        and type(nets[2]) is LowLevelNetwork
+        and all(net.q_head.weight.dtype == th.float32 for net in nets)
     )
 
 
@@ -178,17 +182,29 @@ def _set_grad(param: th.Tensor, value: th.Tensor) -> None:
         param.grad.copy_(value)
 
 
+def _bias_grad(bias: th.Tensor, dz: th.Tensor) -> None:
+    if bias.grad is None:
+        bias.grad = dz.sum(0)
+    else:
+        th.sum(dz, 0, out=bias.grad)
+
+
+def _relu_backward(grad: th.Tensor, output: th.Tensor) -> th.Tensor:
+    """The gradient before a ReLU from the one after it and its output (autograd's own rule)."""
+    return th.ops.aten.threshold_backward(grad, output, 0)
+
+
 def _linear_grads(layer: Any, dz: th.Tensor, x: th.Tensor) -> None:
     """Weight and bias gradients of ``layer`` given the gradient ``dz`` at its output and its input ``x``."""
     _set_grad(layer.weight, linear(dz.t(), x.t()))
-    _set_grad(layer.bias, dz.sum(0))
+    _bias_grad(layer.bias, dz)
 
 
 def _embedding_grads(layer: Any, dz: th.Tensor, target: th.Tensor) -> None:
     """Gradients of a linear layer fed one-hots of ``target``: rows of ``dz`` added up per target."""
     grad_t = dz.new_zeros(layer.weight.shape[1], layer.weight.shape[0]).index_add_(0, target, dz)
     _set_grad(layer.weight, grad_t.t())
-    _set_grad(layer.bias, dz.sum(0))
+    _bias_grad(layer.bias, dz)
 
 
 def _trunk_backward(
@@ -211,9 +227,9 @@ def _trunk_backward(
     :param need_seg_grad: also return the gradient at ``seg`` (the high level's reduced maps)
     """
     fusion = net.fusion[0]
-    dz = d_features * (trunk.features > 0)
+    dz = _relu_backward(d_features, trunk.features)
     _linear_grads(fusion, dz, trunk.joint)
-    d_joint = linear(dz, fusion.weight.t()) * (trunk.joint > 0)
+    d_joint = _relu_backward(linear(dz, fusion.weight.t()), trunk.joint)
     hidden = trunk.features.shape[1]
     d_seg = d_joint[:, :hidden]
     _linear_grads(net.seg_fc[0], d_seg, seg)
@@ -284,8 +300,8 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
     high, high_t = policy.high, policy.high_target
     inputs = _inputs(data)
     batch, sg, target = data.subgoals.shape[0], data.subgoals, data.target
-    n_labels = inputs.seg.shape[-1]
-    seg_rows = inputs.seg.reshape(-1, n_labels)
+    rows = th.arange(batch, device=sg.device)
+    seg_rows = inputs.seg.reshape(-1, inputs.seg.shape[-1])
 
     # the online and target 1x1 convolutions over every frame (s and s' share T - 1 of theirs)
     maps_online = th.mv(seg_rows, high.reduce.weight[0]).add_(high.reduce.bias).view(batch, -1)
@@ -296,55 +312,40 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
     # the online high level on s and s', then its heads; the target one on s'
     pair = _Pair(th.cat([seg_s, seg_n]), th.cat([depth_s, depth_n]), th.cat([target, target]))
     trunk = _trunk(high, *pair)
-    head_w = th.cat([high.q_head.weight, high.term_head.weight])
-    head_b = th.cat([high.q_head.bias, high.term_head.bias])
-    heads = linear(trunk.features, head_w, head_b)
+    heads = _heads(high, trunk.features)
     n_subgoals = high.q_head.weight.shape[0]
-    q, q_next = heads[:batch, :n_subgoals], heads[batch:, :n_subgoals]
-    beta_logits = heads[:, n_subgoals:]
-    trunk_t = _trunk(high_t, _rows(maps_target, inputs)[1], depth_n, target)
-    heads_t = linear(
-        trunk_t.features,
-        th.cat([high_t.q_head.weight, high_t.term_head.weight]),
-        th.cat([high_t.q_head.bias, high_t.term_head.bias]),
-    )
-    q_next_target, beta_next_target = heads_t[:, :n_subgoals], th.sigmoid(heads_t[:, n_subgoals:])
+    q, q_next, beta_logits = heads[:batch, :n_subgoals], heads[batch:, :n_subgoals], heads[:, n_subgoals:]
+    heads_t = _heads(high_t, _trunk(high_t, _rows(maps_target, inputs)[1], depth_n, target).features)
+    q_next_target = heads_t[:, :n_subgoals]
 
     if m.use_termination:
         beta_next = th.sigmoid(beta_logits[batch:])
-        beta_u = beta_next_target if m.beta_next_from == "target" else beta_next
+        beta_u = th.sigmoid(heads_t[:, n_subgoals:]) if m.beta_next_from == "target" else beta_next
     else:
         beta_next = beta_u = th.zeros_like(q_next)
     switch_cost = m.deliberation_cost if m.use_termination else 0.0
     target_r = batch_target(data, q_next_target, q_next, beta_u, m.gamma, switch_cost, m.return_lower_bound)
-    q_sg = chosen(q, sg)
-    losses = {"high_loss": F.mse_loss(q_sg, target_r)}
+    residual = q[rows, sg] - target_r
+    losses = {"high_loss": residual.square().mean()}
 
     # d/dheads: Q at s; the termination logits at s (the head alone) or at s' (through the trunk)
     d_heads = th.zeros_like(heads)
-    rows = th.arange(batch, device=q.device)
-    d_heads[rows, sg] = 2.0 * (q_sg - target_r) / batch
+    d_heads[rows, sg] = residual * (2.0 / batch)
     margin = m.termination_margin + m.deliberation_cost
     trunk_rows = batch  # the rows of the online high level that carry gradient into its trunk
     if m.use_termination and m.termination_update == "head":
-        beta_s = th.sigmoid(beta_logits[:batch])
-        weights_s = chosen(data.valid, sg).float()
-        losses["termination_loss"] = head_termination_loss(beta_s, q, sg, data.valid, weights_s, margin)
-        f = chosen(q, sg) - masked_max(q, data.valid) + margin
-        b = chosen(beta_s, sg)
-        d_heads[rows, n_subgoals + sg] = f * (weights_s / weights_s.sum().clamp(min=1.0)) * (1.0 - b) * b
+        b = th.sigmoid(beta_logits[rows, sg])
+        weights = data.valid[rows, sg].float()
+        gap = head_termination_gap(q, sg, data.valid, margin)
+        losses["termination_loss"] = head_termination_value(b, gap, weights)
+        d_heads[rows, n_subgoals + sg] = gap * (weights / weights.sum().clamp(min=1.0)) * (1.0 - b) * b
     elif m.use_termination:
-        weights_n = termination_weights(data.dones, data.forced_ends, chosen(data.next_valid, sg))
+        weights = termination_weights(data.dones, data.forced_ends, data.next_valid[rows, sg])
         epsilon = m.exploration_rate if m.termination_value == "behaviour" else 0.0
-        losses["termination_loss"] = termination_loss(
-            beta_next, q_next, sg, data.next_valid, weights_n, margin, epsilon
-        )
-        valid = data.next_valid.float()
-        mean = (q_next * valid).sum(1) / valid.sum(1).clamp(min=1.0)
-        value = (1.0 - epsilon) * masked_max(q_next, data.next_valid) + epsilon * mean
-        advantage = chosen(q_next, sg) - value + margin
-        b = chosen(beta_next, sg)
-        share = weights_n / weights_n.sum().clamp(min=1.0)
+        advantage = termination_advantage(q_next, sg, data.next_valid, margin, epsilon)
+        b = beta_next[rows, sg]
+        share = weights / weights.sum().clamp(min=1.0)
+        losses["termination_loss"] = (b * advantage * share).sum()
         d_heads[batch + rows, n_subgoals + sg] = advantage * share * (1.0 - b) * b
         trunk_rows = 2 * batch
     else:
@@ -364,18 +365,16 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
         low = policy.low
         nets.append(low)
         trunk_l = _trunk(low, channel, depth_s, target)
-        q_low_all = linear(trunk_l.features, low.q_head.weight, low.q_head.bias)
-        q_low = chosen(q_low_all, actions)
+        q_low = linear(trunk_l.features, low.q_head.weight, low.q_head.bias)
+        residual = q_low[rows, actions] - target_r
         if m.low_random_rows:
-            losses["low_loss"] = F.mse_loss(q_low, target_r)
-            d_q = 2.0 * (q_low - target_r) / batch
+            losses["low_loss"] = residual.square().mean()
+            d_q = residual * (2.0 / batch)
         else:
-            losses["low_loss"] = weighted_mse(q_low, target_r, is_object)
-            d_q = 2.0 * (q_low - target_r) * (is_object / is_object.sum().clamp(min=1.0))
-        d_q_all = th.zeros_like(q_low_all)
-        d_q_all[rows, actions] = d_q
-        _linear_grads(low.q_head, d_q_all, trunk_l.features)
-        _trunk_backward(low, trunk_l, linear(d_q_all, low.q_head.weight.t()), channel, depth_s, target, False)
+            share = is_object / is_object.sum().clamp(min=1.0)
+            losses["low_loss"] = (residual.square() * share).sum()
+            d_q = residual * share * 2.0
+        _q_backward(low, trunk_l, rows, actions, d_q, channel, depth_s, target)
     else:
         losses["low_loss"] = th.zeros((), device=q.device)
 
@@ -385,22 +384,42 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
     if m.trains_proxy and is_object.sum() > 0:
         nets.append(proxy)
         trunk_p = _trunk(proxy, th.cat([channel, next_channel]), th.cat([depth_s, depth_n]), None)
-        q_p_all = linear(trunk_p.features, proxy.q_head.weight, proxy.q_head.bias)
-        best = q_p_all[batch:].argmax(dim=1)
+        q_p = linear(trunk_p.features, proxy.q_head.weight, proxy.q_head.bias)
+        best = q_p[batch:].argmax(dim=1)
         proxy_t = policy.proxy_target
-        trunk_pt = _trunk(proxy_t, next_channel, depth_n, None)
-        q_next_proxy = chosen(linear(trunk_pt.features, proxy_t.q_head.weight, proxy_t.q_head.bias), best)
-        target_i = intrinsic_target(data.intrinsic_rewards, data.proxy_dones, q_next_proxy, m.gamma)
-        q_proxy = chosen(q_p_all[:batch], actions)
-        losses["proxy_loss"] = ((q_proxy - target_i) ** 2 * is_object).sum() / is_object.sum()
-        d_q_all = th.zeros_like(q_p_all[:batch])
-        d_q_all[rows, actions] = 2.0 * (q_proxy - target_i) * (is_object / is_object.sum())
-        part_p = _Trunk(trunk_p.joint[:batch], trunk_p.features[:batch])
-        _linear_grads(proxy.q_head, d_q_all, part_p.features)
-        _trunk_backward(proxy, part_p, linear(d_q_all, proxy.q_head.weight.t()), channel, depth_s, None, False)
+        q_pt = linear(_trunk(proxy_t, next_channel, depth_n, None).features, proxy_t.q_head.weight, proxy_t.q_head.bias)
+        target_i = intrinsic_target(data.intrinsic_rewards, data.proxy_dones, q_pt[rows, best], m.gamma)
+        residual = q_p[rows, actions] - target_i
+        share = is_object / is_object.sum()
+        losses["proxy_loss"] = (residual.square() * share).sum()
+        part = _Trunk(trunk_p.joint[:batch], trunk_p.features[:batch])
+        _q_backward(proxy, part, rows, actions, residual * share * 2.0, channel, depth_s, None)
     else:
         losses["proxy_loss"] = th.zeros((), device=q.device)
     return losses, nets
+
+
+def _heads(high: Any, features: th.Tensor) -> th.Tensor:
+    """[Q | termination logits] ``(n, 2G)`` of a :class:`HighLevelNetwork` in one product."""
+    weight = th.cat([high.q_head.weight, high.term_head.weight])
+    return linear(features, weight, th.cat([high.q_head.bias, high.term_head.bias]))
+
+
+def _q_backward(
+    net: Any,
+    trunk: _Trunk,
+    rows: th.Tensor,
+    actions: th.Tensor,
+    d_q: th.Tensor,
+    channel: th.Tensor,
+    depth: th.Tensor,
+    target: th.Tensor | None,
+) -> None:
+    """A :class:`LowLevelNetwork`'s gradients from the gradient ``d_q`` at its Q of each row's action."""
+    d_q_all = trunk.features.new_zeros(len(rows), net.q_head.weight.shape[0])
+    d_q_all[rows, actions] = d_q
+    _linear_grads(net.q_head, d_q_all, trunk.features)
+    _trunk_backward(net, trunk, linear(d_q_all, net.q_head.weight.t()), channel, depth, target, False)
 
 
 def _high_backward(

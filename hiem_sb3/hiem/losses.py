@@ -133,11 +133,30 @@ def head_termination_loss(
     :param weights: 1 for the rows that count
     :param margin: xi
     """
-    sg = subgoals.long().unsqueeze(1)
-    q = q.detach()
-    f = q.gather(1, sg).squeeze(1) - masked_max(q, valid) + margin
-    b = beta.gather(1, sg).squeeze(1)
-    loss = th.where(f >= 0, b * f, (1.0 - b) * (-f))
+    f = head_termination_gap(q.detach(), subgoals, valid, margin)
+    return head_termination_value(chosen(beta, subgoals.long()), f, weights)
+
+
+def head_termination_gap(q: th.Tensor, subgoals: th.Tensor, valid: th.Tensor, margin: float) -> th.Tensor:
+    """f of :func:`head_termination_loss`: Q_h(s, sg) - max over valid sg' of Q_h(s, sg') + xi, ``(B,)``.
+
+    :param q: online Q_h(s, .), ``(B, G)``
+    :param subgoals: running sub-goal, ``(B,)``
+    :param valid: valid sub-goals in s, ``(B, G)``
+    :param margin: xi
+    """
+    return chosen(q, subgoals.long()) - masked_max(q, valid) + margin
+
+
+def head_termination_value(beta: th.Tensor, gap: th.Tensor, weights: th.Tensor) -> th.Tensor:
+    """:func:`head_termination_loss` from the running sub-goals' beta ``(B,)`` and f ``(B,)``; its
+    gradient in beta is ``f * weights / max(sum(weights), 1)``.
+
+    :param beta: termination probability of the running sub-goal at s
+    :param gap: f
+    :param weights: 1 for the rows that count
+    """
+    loss = th.where(gap >= 0, beta * gap, (1.0 - beta) * (-gap))
     return (loss * weights).sum() / weights.sum().clamp(min=1.0)
 
 
@@ -164,14 +183,27 @@ def termination_loss(
     :param margin: xi, a small cost of switching (0.005 in the paper)
     :param epsilon: exploration rate of the high level whose value V is
     """
-    sg = subgoals.long().unsqueeze(1)
-    q_next = q_next.detach()
+    advantage = termination_advantage(q_next.detach(), subgoals, next_valid, margin, epsilon)
+    beta = chosen(beta_next, subgoals.long())
+    return (beta * advantage * weights).sum() / weights.sum().clamp(min=1.0)
+
+
+def termination_advantage(
+    q_next: th.Tensor, subgoals: th.Tensor, next_valid: th.Tensor, margin: float, epsilon: float = 0.0
+) -> th.Tensor:
+    """Q_h(s', sg) - V(s') + xi of :func:`termination_loss`, ``(B,)``: its gradient in beta(s', sg)
+    is this times ``weights / max(sum(weights), 1)``.
+
+    :param q_next: online Q_h(s', .), ``(B, G)``
+    :param subgoals: running sub-goal, ``(B,)``
+    :param next_valid: valid sub-goals in s', ``(B, G)``
+    :param margin: xi
+    :param epsilon: exploration rate of the high level whose value V is
+    """
     valid = next_valid.float()
     mean = (q_next * valid).sum(1) / valid.sum(1).clamp(min=1.0)
     value = (1.0 - epsilon) * masked_max(q_next, next_valid) + epsilon * mean
-    advantage = q_next.gather(1, sg).squeeze(1) - value + margin
-    beta = beta_next.gather(1, sg).squeeze(1)
-    return (beta * advantage * weights).sum() / weights.sum().clamp(min=1.0)
+    return chosen(q_next, subgoals.long()) - value + margin
 
 
 def termination_weights(dones: th.Tensor, forced_ends: th.Tensor, still_valid: th.Tensor) -> th.Tensor:
@@ -201,9 +233,12 @@ def intrinsic_target(
 __all__ = [
     "batch_target",
     "chosen",
+    "head_termination_gap",
     "head_termination_loss",
+    "head_termination_value",
     "high_level_target",
     "intrinsic_target",
+    "termination_advantage",
     "termination_loss",
     "termination_weights",
     "weighted_mse",
