@@ -15,15 +15,16 @@ At the end of each update period the acting process
 
 So a run is the serial run with the acting policy one update period (``train_freq`` steps of
 every env) behind: the same sampling, the same updates, acted on one period later. Runs stay
-reproducible (nothing depends on timing). The learner wraps the batches as tensors (their maps
-arrive scaled to [0, 1]) and does the gradient steps; it never reads the replay buffer. Acting one
+reproducible (nothing depends on timing). The learner wraps the batches as tensors (scaling their
+uint8 maps to [0, 1] just before each gradient step) and does the gradient steps; it never reads
+the replay buffer. Acting one
 period behind is not free everywhere: with ``train_freq=1`` on 8 studio envs it cost about 0.1 of
 success rate over 3 seeds, while at the authors' cadence on the apartment no cost showed (docs/algorithms.md).
 
 The acting process's optimisers and target networks are brought up to date when ``learn`` returns
 (or is interrupted) and before every ``save`` (``get_parameters``). The learner needs ``fork``
 (Linux, macOS), the CPU, and one torch thread per process (the default of this package). The two
-batch slots take ``2 x gradient_steps x batch_size`` transitions of float32 maps (170 MB at
+batch slots take ``2 x gradient_steps x batch_size`` transitions of uint8 maps (43 MB at
 ``train_freq=25, gradient_steps=16, batch_size=64`` with 41 labels at 10 x 10), checked against
 the memory available before the fork.
 """
@@ -106,33 +107,25 @@ def _shared_array(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
 
 
 class _Slot:
-    """Room for ``n_batches`` raw batches (:meth:`HIEMReplayBuffer.raw_sample`) in shared memory."""
+    """Room for ``n_batches`` raw batches (:meth:`HIEMReplayBuffer.raw_sample`) in shared memory.
 
-    #: maps the acting process scales to float32 in [0, 1] as it writes them (it has the time to spare)
-    SCALED = ("seg", "depth")
+    The maps stay uint8 here: the learner scales each batch to [0, 1] just before its gradient step,
+    so the floats are still in the cache when the step reads them, and the slot is a quarter of the
+    size (the acting process, which the learner waits for as often as the reverse, writes 4x fewer bytes).
+    """
 
     def __init__(self, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> None:
         self.n_batches = n_batches
-        self.arrays = {
-            name: _shared_array((n_batches, *shape), np.dtype(np.float32) if name in self.SCALED else dtype)
-            for name, (shape, dtype) in layout.items()
-        }
+        self.arrays = {name: _shared_array((n_batches, *shape), dtype) for name, (shape, dtype) in layout.items()}
 
     @classmethod
     def nbytes(cls, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> int:
         """Bytes of a slot of ``n_batches`` batches of this layout."""
-        total = 0
-        for name, (shape, dtype) in layout.items():
-            itemsize = 4 if name in cls.SCALED else np.dtype(dtype).itemsize
-            total += n_batches * int(np.prod(shape)) * itemsize
-        return total
+        return sum(n_batches * int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in layout.values())
 
     def write(self, k: int, raw: dict[str, np.ndarray]) -> None:
         for name, value in raw.items():
-            if name in self.SCALED:  # x / 255 as unit_float does it, bit for bit
-                np.divide(value, np.float32(255.0), out=self.arrays[name][k], dtype=np.float32)
-            else:
-                self.arrays[name][k] = value
+            self.arrays[name][k] = value
 
     def read(self, k: int) -> dict[str, np.ndarray]:
         return {name: array[k] for name, array in self.arrays.items()}
