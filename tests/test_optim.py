@@ -150,3 +150,38 @@ def test_flat_clip_agrees_with_torch_and_falls_back_on_scattered_gradients() -> 
     )
     for p, q in zip(net.parameters(), other.parameters(), strict=True):
         assert th.equal(p.grad, q.grad)
+
+
+@pytest.mark.parametrize("split_head", [False, True])
+def test_clip_and_step_is_the_clip_then_the_step(split_head: bool) -> None:
+    """One call on the flat buffers gives clip_grad_norm_ (of the whole, or of the parameters before
+    the termination head and of the head apart) followed by step(), bit for bit."""
+    _, _, net, flat = pair()
+    _, _, twin, twin_flat = pair()
+    params = list(twin.parameters())
+    split = sum(p.numel() for p in params[:-2]) if split_head else None
+    for k in range(4):
+        for n, o in ((net, flat), (twin, twin_flat)):
+            o.zero_grad()
+            loss(n, 20 + k).backward()
+        if k == 0:  # the first step lays the buffers out
+            for n, o in ((net, flat), (twin, twin_flat)):
+                clip_grad_norm_(n.parameters(), 0.05)
+                o.step()
+            continue
+        assert flat.clip_and_step(0.05, split)
+        for part in (params[:-2], params[-2:]) if split_head else (params,):
+            clip_grad_norm_(part, 0.05)
+        twin_flat.step()
+        assert_same(net, twin)
+        assert all(th.equal(p, q) for p, q in zip(net.parameters(), twin.parameters(), strict=True))
+
+
+def test_clip_and_step_declines_what_it_cannot_do() -> None:
+    net, optimizer, twin, flat = pair()
+    assert not flat.clip_and_step(1.0)  # not laid out before its first step
+    train(twin, flat, 1)
+    assert flat.clip_and_step(1.0)
+    with th.no_grad():
+        twin.q_head.weight.data = twin.q_head.weight.data.clone()  # a replaced tensor: laid out again by step()
+    assert not flat.clip_and_step(1.0)

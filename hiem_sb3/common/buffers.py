@@ -378,11 +378,12 @@ class HIEMReplayBuffer(ReplayBuffer):
         seg, next_seg, depth, next_depth = seg_both[:, :-1], seg_both[:, 1:], depth_both[:, :-1], depth_both[:, 1:]
         dones = raw["dones"] * (1.0 - raw["timeouts"])
 
+        # as_tensor: no copy on the CPU (the raw arrays are the sample's own, or a learner slot's for its request)
         def f32(a: np.ndarray) -> th.Tensor:
-            return self.to_torch(np.asarray(a, dtype=np.float32))
+            return th.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)
 
         def i64(a: np.ndarray) -> th.Tensor:
-            return self.to_torch(np.asarray(a, dtype=np.int64))
+            return th.as_tensor(np.asarray(a, dtype=np.int64), device=self.device)
 
         return HIEMReplayBufferSamples(
             seg=seg,
@@ -397,8 +398,8 @@ class HIEMReplayBuffer(ReplayBuffer):
             dones=f32(dones),
             forced_ends=f32(raw["forced_ends"]),
             proxy_dones=f32(raw["proxy_dones"]),
-            valid=self.to_torch(raw["valid"]),
-            next_valid=self.to_torch(raw["next_valid"]),
+            valid=th.as_tensor(raw["valid"], device=self.device),
+            next_valid=th.as_tensor(raw["next_valid"], device=self.device),
             returns=f32(raw["returns"]),
         )
 

@@ -7,7 +7,7 @@ with ``foreach=True`` falls back to a loop over the tensors on the CPU, as does
 and running averages as views of one contiguous buffer each, so that its step is a handful of
 element-wise passes over one tensor, and :func:`clip_grad_norm_` clips such gradients with one
 norm and one product. Together they take about a third of the time of their torch counterparts
-(``benchmarks/train_throughput.py``'s ``--part optim``).
+(``benchmarks/train_throughput.py``'s ``--part update``).
 """
 
 from __future__ import annotations
@@ -209,17 +209,44 @@ class FlatRMSprop(th.optim.RMSprop):
             if flat is None:
                 others.append(group)
                 continue
-            grad = flat.grad
-            if group["weight_decay"] != 0:
-                grad = grad.add(flat.param, alpha=group["weight_decay"])
-            flat.step.add_(1.0)
-            flat.square_avg.mul_(group["alpha"]).addcmul_(grad, grad, value=1 - group["alpha"])
-            avg = self._sqrt(index, flat.square_avg).add_(group["eps"])
-            flat.param.addcdiv_(grad, avg, value=-group["lr"])
+            self._step_flat(index, group, flat)
         if others:
             with self._only(others):
                 super().step()
         return loss
+
+    def _step_flat(self, index: int, group: dict[str, Any], flat: _FlatGroup) -> None:
+        """RMSprop's arithmetic on a group's flat buffers."""
+        grad = flat.grad
+        if group["weight_decay"] != 0:
+            grad = grad.add(flat.param, alpha=group["weight_decay"])
+        flat.step.add_(1.0)
+        flat.square_avg.mul_(group["alpha"]).addcmul_(grad, grad, value=1 - group["alpha"])
+        avg = self._sqrt(index, flat.square_avg).add_(group["eps"])
+        flat.param.addcdiv_(grad, avg, value=-group["lr"])
+
+    @th.no_grad()
+    def clip_and_step(self, max_norm: float, split: int | None = None) -> bool:
+        """:func:`clip_grad_norm_` then :meth:`step`, for an optimiser of one group laid out flat, in
+        a few operations on its buffers (the per-parameter bookkeeping of both is for the general case).
+
+        :param max_norm: largest norm kept
+        :param split: clip the gradient's first ``split`` elements (the first parameters' in the group's
+            order) and the rest each on their own (None: the whole)
+        :return: whether it did so; False (nothing done) where the optimiser is not one group laid
+            out flat yet (its first :meth:`step` lays it out)
+        """
+        if len(self.param_groups) != 1:
+            return False
+        group, flat = self.param_groups[0], self._flat.get(0)
+        if flat is None or not self._flattenable(group) or not self._is_laid_out(flat, group):
+            return False
+        parts = (flat.grad,) if split is None else (flat.grad[:split], flat.grad[split:])
+        for part in parts:
+            if part.numel():
+                _clip_flat(part, max_norm)
+        self._step_flat(0, group, flat)
+        return True
 
 
 def _contiguous_view(tensors: list[th.Tensor]) -> th.Tensor | None:
@@ -256,6 +283,11 @@ def clip_grad_norm_(parameters: Iterable[th.Tensor], max_norm: float) -> th.Tens
     flat = _contiguous_view(grads)
     if flat is None:
         return th.nn.utils.clip_grad_norm_(params, max_norm)
+    return _clip_flat(flat, max_norm)
+
+
+def _clip_flat(flat: th.Tensor, max_norm: float) -> th.Tensor:
+    """Clip one flat gradient's 2-norm at ``max_norm`` in place, as torch's clip; the norm before."""
     total = th.linalg.vector_norm(flat)
     coefficient = max_norm / (total + 1e-6)
     if flat.device.type != "cpu":

@@ -43,7 +43,7 @@ from hiem_sb3.hiem.losses import (
 def _onednn() -> Any:
     """oneDNN's fp32 linear (``x @ w.T + b``, optionally ReLU'd) where this torch has it and it agrees
     with ``addmm`` on a small product; else None. On the CPUs measured it runs HIEM's products at
-    1.5-1.7x MKL's ``addmm`` (``benchmarks/train_throughput.py --part update``)."""
+    1.5-1.7x MKL's ``addmm`` on HIEM's shapes."""
     op = getattr(getattr(th.ops, "mkldnn", None), "_linear_pointwise", None)
     if op is None or not th.backends.mkldnn.is_available():
         return None
@@ -93,15 +93,22 @@ def _all_or_none_learn(module: nn.Module) -> bool:
     return len(flags) <= 1
 
 
+#: False: HIEM evaluates its networks as modules and updates them by autograd on
+#: :meth:`~hiem_sb3.HIEM.compute_losses`, as before this module (for comparisons: the same math)
+ENABLED = True
+
+
 def standard_networks(policy: Any) -> bool:
     """Whether a HIEM policy's networks are :class:`HighLevelNetwork` and :class:`LowLevelNetwork`
-    in float32, which this module's code evaluates (cheap enough to ask at every step).
+    in float32, which this module's code evaluates (cheap enough to ask at every step), and
+    :data:`ENABLED` is set.
 
     :param policy: a :class:`~hiem_sb3.hiem.policies.HIEMPolicy`
     """
     nets = (policy.high, policy.low, policy.proxy)
     return (
-        type(nets[0]) is HighLevelNetwork
+        ENABLED
+        and type(nets[0]) is HighLevelNetwork
         and type(nets[1]) is LowLevelNetwork
         and type(nets[2]) is LowLevelNetwork
         and all(net.q_head.weight.dtype == th.float32 for net in nets)
@@ -279,7 +286,25 @@ def _rows(x: th.Tensor, inputs: _Inputs) -> tuple[th.Tensor, th.Tensor]:
     return x[:, : inputs.span], x[:, inputs.frame : inputs.frame + inputs.span]
 
 
-def gradient_step(model: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Module]]:
+class Learning(NamedTuple):
+    """Which networks of a policy learn (not frozen), asked once per update period."""
+
+    high: bool
+    low: bool
+    proxy: bool
+
+
+def learning_parts(policy: Any) -> Learning:
+    """:class:`Learning` of a HIEM policy.
+
+    :param policy: a :class:`~hiem_sb3.hiem.policies.HIEMPolicy`
+    """
+    return Learning(_learns(policy.high), _learns(policy.low), _learns(policy.proxy))
+
+
+def gradient_step(
+    model: Any, data: Any, learns: Learning | None = None
+) -> tuple[dict[str, th.Tensor], list[nn.Module]]:
     """The gradients of one batch's losses, written into the networks' ``.grad``.
 
     Only the networks that learn from the batch get gradients, as the autograd path decides: the
@@ -288,14 +313,15 @@ def gradient_step(model: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.
 
     :param model: a :class:`~hiem_sb3.HIEM` that :func:`supports` accepts
     :param data: a batch (:class:`~hiem_sb3.common.buffers.HIEMReplayBufferSamples`)
+    :param learns: :func:`learning_parts` of its policy (None: asked here)
     :return: the losses (as :meth:`~hiem_sb3.HIEM.compute_losses` names them) and the networks
         that got gradients, in the order high, low, proxy
     """
     with th.no_grad():
-        return _gradient_step(model, data)
+        return _gradient_step(model, data, learns or learning_parts(model.policy))
 
 
-def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Module]]:
+def _gradient_step(m: Any, data: Any, learns: Learning) -> tuple[dict[str, th.Tensor], list[nn.Module]]:
     policy = m.policy
     high, high_t = policy.high, policy.high_target
     inputs = _inputs(data)
@@ -352,7 +378,7 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
         losses["termination_loss"] = th.zeros((), device=q.device)
 
     nets: list[nn.Module] = []
-    if _learns(high):
+    if learns.high:
         nets.append(high)
         _high_backward(high, d_heads, trunk, pair, inputs, seg_rows, trunk_rows, m.use_termination)
 
@@ -361,7 +387,7 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
     channel, next_channel = _rows(channels, inputs)
     is_object = (sg != m.random_subgoal).float()
     actions = data.actions
-    if m.trains_low and _learns(policy.low):
+    if m.trains_low and learns.low:
         low = policy.low
         nets.append(low)
         trunk_l = _trunk(low, channel, depth_s, target)
@@ -379,7 +405,7 @@ def _gradient_step(m: Any, data: Any) -> tuple[dict[str, th.Tensor], list[nn.Mod
         losses["low_loss"] = th.zeros((), device=q.device)
 
     proxy = policy.proxy
-    if not _learns(proxy):
+    if not learns.proxy:
         return losses, nets  # a frozen proxy: not computed (as compute_losses)
     if m.trains_proxy and is_object.sum() > 0:
         nets.append(proxy)
@@ -463,4 +489,13 @@ def _high_backward(
     _set_grad(high.reduce.bias, d_maps.sum().view(1))
 
 
-__all__ = ["gradient_step", "high_heads", "linear", "low_q", "standard_networks", "supports"]
+__all__ = [
+    "Learning",
+    "gradient_step",
+    "high_heads",
+    "learning_parts",
+    "linear",
+    "low_q",
+    "standard_networks",
+    "supports",
+]

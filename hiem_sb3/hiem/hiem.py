@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, ClassVar, NamedTuple, Self
 
 import numpy as np
@@ -18,7 +18,7 @@ from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead, s
 from hiem_sb3.common.concurrent import ConcurrentLearner, check_concurrent_learner
 from hiem_sb3.common.hindsight import hit_masks, scene_task
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, base_arguments, check_range
-from hiem_sb3.common.optim import clip_grad_norm_
+from hiem_sb3.common.optim import FlatRMSprop, clip_grad_norm_
 from hiem_sb3.common.subgoals import (
     HISTORY_LENGTH,
     RANDOM_OPTION_ENDS,
@@ -796,20 +796,44 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             "proxy_loss": [],
         }
         by_hand = fused.supports(self)
+        learns = fused.learning_parts(self.policy) if by_hand else None
+        steppers = {}  # per network: how its gradient is clipped and the network stepped
         for data in batches:
-            losses, learning = fused.gradient_step(self, data) if by_hand else self._autograd_step(data)
+            losses, learning = fused.gradient_step(self, data, learns) if by_hand else self._autograd_step(data)
             for net in learning:
-                if net is self.policy.high and self.termination_update == "head":
-                    # the termination layer's gradient is clipped on its own (the authors')
-                    head, rest = self._high_param_groups()
-                    clip_grad_norm_(rest, self.max_grad_norm)
-                    clip_grad_norm_(head, self.max_grad_norm)
-                else:
-                    clip_grad_norm_(net.parameters(), self.max_grad_norm)
-                self._optimizer_of(net).step()
+                if id(net) not in steppers:
+                    steppers[id(net)] = self._stepper(net)
+                steppers[id(net)]()
             for key, value in losses.items():
                 logs[key].append(float(value.detach()))
         return logs
+
+    def _stepper(self, net: th.nn.Module) -> Callable[[], None]:
+        """Clip ``net``'s gradient and step its optimiser: the termination layer's gradient on its own
+        under the authors' termination update; by one call on FlatRMSprop's flat buffers where it can."""
+        optimizer = self._optimizer_of(net)
+        head: list[th.nn.Parameter] = []
+        if net is self.policy.high and self.termination_update == "head":
+            head, rest = self._high_param_groups()
+        split = None
+        if head and isinstance(optimizer, FlatRMSprop) and len(optimizer.param_groups) == 1:
+            params = optimizer.param_groups[0]["params"]
+            ids = {id(p) for p in head}
+            if {id(p) for p in params[-len(head) :]} == ids:  # the head's gradient: the flat buffer's tail
+                split = sum(p.numel() for p in params[: -len(head)])
+
+        def step() -> None:
+            if isinstance(optimizer, FlatRMSprop) and (not head or split is not None):
+                if optimizer.clip_and_step(self.max_grad_norm, split):
+                    return
+            if head:
+                clip_grad_norm_(rest, self.max_grad_norm)
+                clip_grad_norm_(head, self.max_grad_norm)
+            else:
+                clip_grad_norm_(net.parameters(), self.max_grad_norm)
+            optimizer.step()
+
+        return step
 
     def _optimizer_of(self, net: th.nn.Module) -> th.optim.Optimizer:
         policy = self.policy
