@@ -24,7 +24,24 @@ Frames/s are env frames per second of one ``learn`` call, from the end of its wa
 ``--repeats`` runs of a fresh model (3; every run is in the JSON). The best N is that of the
 fastest HIEM row at ratio 0.64. Bars at ratio 0.64: HIEM (best N) >= 10x one-env HIEM, >= 1.0x DQN.
 
-    python benchmarks/train_throughput.py [--part all|env|train] [--frames 20000] [--n-envs 16,64,256]
+``paper`` part (issue 22): the reproduction's own models (``hiem-reproduce --budget paper --recipe
+paper``: 64 envs, replay 10,000, a batch of 64 per network every 100 frames) for each stage of
+``--stages`` (the proxy stage and h-DQN train the high level and the proxy; the HIEM stage the high
+level with its termination head and Q_l^e, the proxy frozen), serially and with the concurrent
+learner, by today's code (:data:`hiem_sb3.hiem.fused.ENABLED`: the hand-written gradient step and
+acting) and, with ``--before``, by the code before it (``ENABLED = False``: autograd on
+``compute_losses``, the networks called as modules). Each model first fills its replay ring, then
+the models run ``--chunks`` chunks of ``--periods`` update periods each in turn, so that a change of
+the machine's load falls on all of them alike. Each row gives the frames/s of the wall clock, the
+CPU time of the acting process per 64-env step and, with the concurrent learner, of the learner
+per update, the frames/s that two free cores would give (the slower of the two processes), and the
+hours of the authors' budget at that rate (100k proxy + 200k h-DQN + 300k HIEM episodes of
+``--episode-frames`` frames, 400 by default; the runs' mean episode length is printed beside).
+
+``update`` part: one gradient step of the HIEM stage on the same batches, by hand and by autograd
+(the two interleaved batch by batch), and the optimiser's clip and step.
+
+    python benchmarks/train_throughput.py [--part all|env|train|paper|update] [--frames 20000]
 """
 
 from __future__ import annotations
@@ -255,9 +272,198 @@ def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
         )
 
 
+#: the paper budget's stages: row of hiem_sb3.reproduce.settings.PAPER -> its episodes (the authors')
+PAPER_STAGES = {"proxy": 100_000, "h-dqn": 200_000, "hiem": 300_000}
+
+
+def paper_model(stage: str, learner: str, env: Any) -> BaseAlgorithm:
+    """The reproduction's model of a stage (``--budget paper --recipe paper``), untrained; the
+    HIEM stage's proxy frozen as it is when the stage starts from h-DQN."""
+    from dataclasses import replace
+
+    from hiem_sb3.reproduce.building import build_model
+    from hiem_sb3.reproduce.settings import PAPER
+
+    settings = replace(PAPER, recipe="paper", concurrent_learner=learner == "concurrent")
+    spec = settings.methods[stage]
+    model = build_model(spec, settings, env, seed=0)
+    if spec.freeze:
+        model.init_from(model, parts=(), freeze=spec.freeze)
+    return model
+
+
+def paper_env(stage: str) -> Any:
+    from hiem_sb3.reproduce.building import make_vec
+    from hiem_sb3.reproduce.settings import PAPER
+
+    return make_vec(PAPER, PAPER.methods[stage], PAPER.n_envs, seed=0)
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class LearnerClock(BaseCallback):
+    """At the end of ``learn``, before its learner process ends: that process's CPU seconds (the
+    last request, sent at the last update period's end, is hardly begun then: it is not counted)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seconds = 0.0
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        learner = getattr(self.model, "_learner", None)
+        process = getattr(learner, "_process", None)
+        if process is not None and process.pid is not None:
+            self.seconds += _cpu_seconds(process.pid)
+
+
+class PaperRun:
+    """One (stage, path, learner) model and its timed chunks."""
+
+    def __init__(self, stage: str, by_hand: bool, learner: str) -> None:
+        from hiem_sb3.hiem import fused
+
+        self.stage, self.by_hand, self.learner = stage, by_hand, learner
+        fused.ENABLED = by_hand
+        self.env = paper_env(stage)
+        self.model = paper_model(stage, learner, self.env)
+        self.period = self.model.n_envs * self.model.train_freq.frequency  # type: ignore[attr-defined]
+        # past learning_starts and once round the replay ring (its pages touched, as in a long run)
+        ring = 2 * self.model.replay_buffer.buffer_size * self.model.n_envs
+        warmup = self.model.learning_starts + ring
+        self.model.learn(warmup + (-warmup) % self.period)
+        self.wall = self.cpu = self.learner_cpu = 0.0
+        self.frames = self.updates = self.learner_updates = 0
+
+    def chunk(self, periods: int) -> None:
+        from hiem_sb3.hiem import fused
+
+        fused.ENABLED = self.by_hand
+        clock = LearnerClock()
+        updates = self.model._n_updates
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
+        self.model.learn(periods * self.period, callback=clock, reset_num_timesteps=False)
+        self.wall += time.perf_counter() - start_wall
+        self.cpu += time.process_time() - start_cpu
+        self.learner_cpu += clock.seconds
+        self.frames += periods * self.period
+        self.updates += self.model._n_updates - updates
+        if self.learner == "concurrent":  # the learner's clock stopped before the last request
+            self.learner_updates += self.model._n_updates - updates - self.model.gradient_steps
+
+    def row(self, episode_frames: float) -> dict[str, Any]:
+        steps = self.frames / self.model.n_envs
+        fps = self.frames / self.wall
+        acting_ms = self.cpu / steps * 1e3
+        row: dict[str, Any] = {
+            "stage": self.stage,
+            "path": "by hand" if self.by_hand else "before",
+            "learner": self.learner,
+            "frames_per_s": fps,
+            "acting_ms_per_step": acting_ms,
+        }
+        updates_per_step = self.updates / steps
+        if self.learner == "concurrent":
+            update_ms = self.learner_cpu / max(self.learner_updates, 1) * 1e3
+            row["learner_ms_per_update"] = update_ms
+            row["two_core_frames_per_s"] = self.model.n_envs / max(acting_ms, update_ms * updates_per_step) * 1e3
+        else:
+            row["two_core_frames_per_s"] = self.model.n_envs / acting_ms * 1e3
+        lengths = [info["l"] for info in self.model.ep_info_buffer]
+        row["mean_episode_frames"] = float(np.mean(lengths)) if lengths else None
+        row["stage_hours"] = PAPER_STAGES[self.stage] * episode_frames / fps / 3600
+        return row
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def paper_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    unknown = set(args.stages) - set(PAPER_STAGES)
+    if unknown:
+        raise SystemExit(f"unknown --stages {sorted(unknown)}; valid: {', '.join(PAPER_STAGES)}")
+    paths = [True, False] if args.before else [True]
+    rows = []
+    for stage in args.stages:
+        runs = [PaperRun(stage, by_hand, learner) for by_hand in paths for learner in args.learners]
+        for k in range(args.chunks):
+            for run in runs if k % 2 == 0 else runs[::-1]:
+                run.chunk(args.periods)
+        for run in runs:
+            rows.append(run.row(args.episode_frames))
+            print(json.dumps(rows[-1]), flush=True)
+            run.close()
+    results["paper"] = {"rows": rows, "load": os.getloadavg(), "episode_frames": args.episode_frames}
+    print(f"\nload average {', '.join(f'{v:.2f}' for v in os.getloadavg())} (2 cores; other jobs count)")
+    print(
+        "| stage | code | learner | frames/s | acting ms CPU / 64-env step | learner ms CPU / update "
+        "| 2 free cores: frames/s | stage hours at the frames/s | mean episode |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for row in rows:
+        update = f"{row['learner_ms_per_update']:.2f}" if "learner_ms_per_update" in row else ""
+        mean = f"{row['mean_episode_frames']:.0f}" if row["mean_episode_frames"] else ""
+        print(
+            f"| {row['stage']} | {row['path']} | {row['learner']} | {row['frames_per_s']:,.0f} | "
+            f"{row['acting_ms_per_step']:.2f} | {update} | {row['two_core_frames_per_s']:,.0f} | "
+            f"{row['stage_hours']:.1f} | {mean} |"
+        )
+    budget_frames = {stage: episodes * args.episode_frames for stage, episodes in PAPER_STAGES.items()}
+    for path in ("by hand", "before"):
+        for learner in args.learners:
+            rates = {r["stage"]: r["frames_per_s"] for r in rows if r["path"] == path and r["learner"] == learner}
+            if not rates:
+                continue
+            fallback = rates.get("hiem", next(iter(rates.values())))
+            hours = sum(frames / rates.get(stage, fallback) for stage, frames in budget_frames.items()) / 3600
+            measured = ", ".join(sorted(rates))
+            print(
+                f"authors' budget ({sum(PAPER_STAGES.values()):,} episodes x {args.episode_frames:.0f} frames), "
+                f"{path}, {learner}: {hours:.0f} hours of training at the measured rates ({measured}; "
+                "the HIEM stage's for the others)"
+            )
+
+
+def update_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    """One gradient step of the HIEM stage by hand and by autograd on the same batches, interleaved."""
+    from hiem_sb3.hiem import fused
+
+    env = paper_env("hiem")
+    model = paper_model("hiem", "serial", env)
+    model.learn(model.learning_starts + 2 * model.n_envs * model.train_freq.frequency)  # type: ignore[attr-defined]
+    np.random.seed(0)
+    raws = [model.replay_buffer.raw_sample(model.batch_size) for _ in range(16)]
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for k in range(args.repeats * 4):
+        for by_hand in (True, False) if k % 2 == 0 else (False, True):
+            fused.ENABLED = by_hand
+            total = 0.0
+            for raw in raws:
+                batch = model.replay_buffer.samples_from_raw(raw)
+                start = time.process_time()
+                model._gradient_steps(iter([batch]))
+                total += time.process_time() - start
+            times[by_hand].append(total / len(raws) * 1e3)
+    fused.ENABLED = True
+    by_hand, before = float(np.median(times[True])), float(np.median(times[False]))
+    results["update"] = {"by_hand_ms": by_hand, "autograd_ms": before, "load": os.getloadavg()}
+    print(
+        f"HIEM stage update (gradient step, clip, RMSprop; batch {model.batch_size}): by hand {by_hand:.2f} ms CPU, "
+        f"autograd {before:.2f} ms CPU -> x{before / by_hand:.2f}; load {os.getloadavg()[0]:.2f}"
+    )
+    env.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--part", choices=("all", "env", "train"), default="all")
+    parser.add_argument("--part", choices=("all", "env", "train", "paper", "update"), default="all")
     parser.add_argument("--scene", default="apartment")
     parser.add_argument("--resolution", type=int, default=None, help="image side (default: the env's)")
     parser.add_argument("--hidden", type=int, default=128)
@@ -280,6 +486,19 @@ def main() -> None:
         action="store_false",
         help="leave out HIEM with concurrent_learner=True (the learner in a second process)",
     )
+    parser.add_argument(
+        "--stages",
+        type=lambda v: v.split(","),
+        default=["hiem"],
+        help="paper part: stages, of " + ",".join(PAPER_STAGES),
+    )
+    parser.add_argument("--learners", type=lambda v: v.split(","), default=["serial", "concurrent"])
+    parser.add_argument("--before", action="store_true", help="paper part: also the code before issue 22's")
+    parser.add_argument("--chunks", type=int, default=6, help="paper part: timed chunks per model")
+    parser.add_argument("--periods", type=int, default=12, help="paper part: update periods per chunk")
+    parser.add_argument(
+        "--episode-frames", type=float, default=400.0, help="paper part: frames per episode of the projection"
+    )
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
     parser.add_argument("--_build", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -297,6 +516,10 @@ def main() -> None:
         env_part(args, results)
     if args.part in ("all", "train"):
         train_part(args, results)
+    if args.part in ("all", "paper"):
+        paper_part(args, results)
+    if args.part in ("all", "update"):
+        update_part(args, results)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)
