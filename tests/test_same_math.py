@@ -561,3 +561,25 @@ def state_frame(seg: np.ndarray, rng: np.random.Generator) -> Any:
     from hiem_sb3.common.buffers import HIEMFrame
 
     return HIEMFrame(seg, rng.integers(0, 256, size=seg.shape[:3], dtype=np.uint8), np.full(len(seg), SOFA))
+
+
+def test_the_shallow_image_transpose_gives_sb3s_observations(tmp_path: Any) -> None:
+    """HIEM's env wrapper transposes ``rgb`` as SB3's VecTransposeImage does, without copying the
+    other keys, and a saved model loads with an env (the same spaces)."""
+    from stable_baselines3.common.vec_env import VecTransposeImage
+
+    from hiem_sb3.common.vec_env import ShallowVecTransposeImage
+
+    model = vec_model()
+    assert isinstance(model.env, ShallowVecTransposeImage)
+    inner = model.env.venv
+    sb3 = VecTransposeImage(inner)
+    obs = inner.reset()
+    theirs, ours = sb3.transpose_observations(obs), model.env.transpose_observations(obs)
+    assert set(theirs) == set(ours) and ours is not obs
+    for key in theirs:
+        np.testing.assert_array_equal(theirs[key], ours[key])
+    assert ours["depth"] is obs["depth"] and ours["rgb"].shape[1] == 3  # no copy; channels first
+    assert model.env.observation_space == sb3.observation_space
+    model.save(tmp_path / "m.zip")
+    HIEM.load(tmp_path / "m.zip", env=make_vec_env(TaskEnv, n_envs=3, seed=0))

@@ -20,13 +20,14 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 
 from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, unit_float
 from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of
 from hiem_sb3.common.staged import check_parts, copy_parts, load_source, set_frozen
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
+from hiem_sb3.common.vec_env import ShallowVecTransposeImage
 
 StateT = TypeVar("StateT", bound=tuple[Any, ...])
 SelfAlgo = TypeVar("SelfAlgo", bound="ObjectSearchOffPolicyAlgorithm")
@@ -372,6 +373,21 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
         self.frozen_parts = tuple(self.frozen_parts)  # SB3's JSON save turns tuples into lists
         set_frozen(self.policy, self.frozen_parts)
+
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """SB3's, with :class:`~hiem_sb3.common.vec_env.ShallowVecTransposeImage` where SB3 puts its
+        ``VecTransposeImage`` (for the ``rgb`` key, which these algorithms never read): the same
+        observations and spaces, without a deep copy of every observation at every step.
+
+        :param env: the env
+        :param verbose: 1 prints the wrappers used
+        :param monitor_wrapper: wrap a single env in a ``Monitor``
+        """
+        wrapped = OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+        if type(wrapped) is VecTransposeImage:
+            return ShallowVecTransposeImage(wrapped.venv)
+        return wrapped
 
     # ------------------------------------------------------------------ set-up
     def _setup_replay(self, n_subgoals: int) -> None:

@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.monitor import Monitor, ResultsWriter
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from hiem_envs.envs.vector import ObjectSearchVectorEnv
@@ -209,6 +209,28 @@ class ObjectSearchVecEnv(VecEnv):
         return [issubclass(wrapper_class, Monitor) for _ in self._indices(indices)]
 
 
+class ShallowVecTransposeImage(VecTransposeImage):
+    """SB3's ``VecTransposeImage`` without its deep copy of each Dict observation.
+
+    SB3's copies the whole dict (every key's array) before it swaps the image keys for transposed
+    views, at every step; this one makes a new dict with the same arrays and the transposed views:
+    the same observations and spaces, and nothing changed in place either way. (ObjectSearch-v0's
+    observations are fresh arrays at each step, so no one else holds them.)
+    """
+
+    def transpose_observations(self, observations: np.ndarray | dict) -> np.ndarray | dict:
+        """The observations with the image keys transposed to channels first.
+
+        :param observations: a batch, Dict or not
+        """
+        if self.skip or not isinstance(observations, dict):
+            return super().transpose_observations(observations)
+        out = dict(observations)
+        for key in self.image_space_keys:
+            out[key] = self.transpose_image(out[key])
+        return out
+
+
 def make_vec_env(
     env_id: str | Callable[..., gym.Env],
     n_envs: int = 1,
@@ -276,4 +298,4 @@ def make_vec_env(
     return vec_env
 
 
-__all__ = ["ObjectSearchVecEnv", "make_vec_env"]
+__all__ = ["ObjectSearchVecEnv", "ShallowVecTransposeImage", "make_vec_env"]
