@@ -5,7 +5,9 @@ too long, a "random" option seeing a sub-goal appear: :meth:`OptionHierarchy.for
 the termination head; where none runs, the high level picks a valid sub-goal
 (:meth:`OptionHierarchy.valid_mask`) epsilon-greedily; the low level then acts with the proxy
 Q_l^i (probability alpha) or the extrinsic Q_l^e, and uniformly at random for the "random"
-sub-goal (:meth:`OptionHierarchy.low_level_actions`).
+sub-goal (:meth:`OptionHierarchy.low_level_actions`). :class:`OptionCounts` counts the options that
+end, by how they ended, which low level drove them and their length; :func:`option_summary` sums
+them up.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import zlib
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -47,6 +49,157 @@ class OptionRecord(NamedTuple):
     option_lengths: deque[int]  # atomic actions of each option that ended
     option_successes: deque[bool]  # whether it reached its sub-goal
     subgoal_counts: np.ndarray  # (G,) int64, incremented per sub-goal chosen
+
+
+#: how an option ended (the first axis of :attr:`OptionCounts.ends`): its sub-goal reached; lost
+#: (``option_end``); the termination head; ``max_option_steps``; a "random" option seeing a sub-goal
+#: appear (``random_option_end="new_sight"``); the episode's end (success or time limit) while it ran
+END_REASONS = ("reached", "lost", "head", "cap", "new_sight", "episode")
+#: which low level acted in an option (the second axis): an object option whose every step was
+#: Q_l^e's, one whose every step was the proxy's, one with steps of both (alpha draws per step), the
+#: "random" sub-goal's
+OPTION_KINDS = ("extrinsic", "proxy", "mixed", "random")
+#: option lengths counted one by one (the third axis); longer options share the last count
+MAX_COUNTED_LENGTH = 64
+_REACHED, _LOST, _HEAD, _CAP, _NEW_SIGHT, _EPISODE = range(len(END_REASONS))
+_EXTRINSIC, _PROXY, _MIXED, _RANDOM = range(len(OPTION_KINDS))
+
+
+class OptionCounts:
+    """Counts of the options that ended, by end reason, low level and length, kept as numpy arrays.
+
+    :meth:`OptionHierarchy.step` adds to it (a few vector operations per step); the difference of
+    two copies of :attr:`ends` counts the options between them (:func:`option_summary`).
+
+    :param n_envs: envs of the running options (refitted, and their Q_l^e step counts cleared,
+        when a step has another number)
+    """
+
+    def __init__(self, n_envs: int = 0) -> None:
+        #: (reasons, kinds, MAX_COUNTED_LENGTH + 1) int64: options that ended
+        self.ends = np.zeros((len(END_REASONS), len(OPTION_KINDS), MAX_COUNTED_LENGTH + 1), dtype=np.int64)
+        #: (n,) int64: steps of each env's running option taken by Q_l^e
+        self.extrinsic = np.zeros(n_envs, dtype=np.int64)
+        #: (n,) bool or None: envs whose options are counted (None: all), e.g. an evaluation's
+        #: envs still playing the episodes it keeps
+        self.active: np.ndarray | None = None
+
+    def fit(self, n_envs: int) -> None:
+        """Make room for ``n_envs`` running options (the counts of the running ones start afresh).
+
+        :param n_envs: envs of the step
+        """
+        if self.extrinsic.shape[0] != n_envs:
+            self.extrinsic = np.zeros(n_envs, dtype=np.int64)
+            self.active = None
+
+    def add(
+        self, rows: np.ndarray, subgoal: np.ndarray, steps: np.ndarray, reason: int | np.ndarray, random_subgoal: int
+    ) -> None:
+        """Count the options of ``rows`` (env indices) as ended.
+
+        :param rows: envs whose option ended
+        :param subgoal: running sub-goal per env
+        :param steps: atomic actions of each env's running option
+        :param reason: index in :data:`END_REASONS`, one or per row
+        :param random_subgoal: index of the "random" sub-goal
+        """
+        reasons = np.asarray(reason, dtype=np.int64)
+        active = self.active
+        if active is not None and active.shape[0] == self.extrinsic.shape[0]:
+            keep = active[rows]
+            rows = rows[keep]
+            reasons = reasons if reasons.ndim == 0 else reasons[keep]
+        if not rows.size:
+            return
+        length, extrinsic = steps[rows], self.extrinsic[rows]
+        # an option has taken one step at least: "all of them Q_l^e's" and "none" exclude each other
+        kind = _MIXED - (_MIXED - _EXTRINSIC) * (extrinsic >= length) - (_MIXED - _PROXY) * (extrinsic == 0)
+        kind[subgoal[rows] == random_subgoal] = _RANDOM
+        np.add.at(self.ends, (reasons, kind, np.minimum(length, MAX_COUNTED_LENGTH)), 1)
+
+    def end_episodes(self, state: HIEMState, rows: np.ndarray, random_subgoal: int) -> None:
+        """Count the options running in ``state`` at ``rows`` as ended with their episode (for the
+        last episodes of an evaluation: no later step sees them end).
+
+        :param state: the hierarchy after the episodes' last step
+        :param rows: bool ``(n,)``, envs whose episode ended
+        :param random_subgoal: index of the "random" sub-goal
+        """
+        if self.extrinsic.shape[0] != len(state.subgoal):
+            return
+        cut = np.flatnonzero(np.asarray(rows, dtype=bool) & (state.subgoal >= 0))
+        self.add(cut, state.subgoal, state.option_steps, _EPISODE, random_subgoal)
+        self.extrinsic[cut] = 0
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Copies of the counts and the running options' Q_l^e steps (for a checkpoint)."""
+        return {"ends": self.ends.copy(), "extrinsic": self.extrinsic.copy()}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state`.
+
+        :param state: from :meth:`state`
+        """
+        self.ends = np.array(state["ends"], dtype=np.int64)
+        self.extrinsic = np.array(state["extrinsic"], dtype=np.int64)
+        self.active = None
+
+
+def _share(part: int | np.integer, whole: int | np.integer) -> float | None:
+    return float(part) / float(whole) if whole else None
+
+
+def _median(by_length: np.ndarray) -> float:
+    """Median of the lengths counted per length (``by_length[k]`` options of length ``k``), as np.median's."""
+    n = int(by_length.sum())
+    cumulative = np.cumsum(by_length)
+    low, high = (np.searchsorted(cumulative, k) for k in ((n + 1) // 2, n // 2 + 1))
+    return (float(low) + float(high)) / 2
+
+
+def option_summary(ends: np.ndarray) -> dict[str, Any]:
+    """The options of a window (:attr:`OptionCounts.ends`, or the difference of two copies) summed up.
+
+    Keys: ``n_options``; ``length_mean``, ``length_median`` (atomic actions), ``length1_share``
+    (options of one step); ``ends`` and ``kinds``: the share of each end reason
+    (:data:`END_REASONS`) and of each low level (:data:`OPTION_KINDS`); ``head_length1_share``:
+    options the termination head ended after one step; ``success_rate``: options ending with
+    their sub-goal reached, of all ("random" ones, never reached, included); ``object_success_rate``:
+    of the object options; ``extrinsic_success_rate``, ``proxy_success_rate``: of the object
+    options driven by Q_l^e (every step), by the proxy (every step); ``extrinsic_ends``: how
+    Q_l^e's object options ended (None without any). An option the episode cut counts as not
+    reached, as in the imitation ceilings' "object options reached". Shares of nothing are None.
+
+    :param ends: ``(reasons, kinds, lengths)`` counts
+    """
+    ends = np.asarray(ends, dtype=np.int64)
+    n = int(ends.sum())
+    if not n:
+        return {"n_options": 0}
+    by_length = ends.sum(axis=(0, 1))
+    lengths = np.arange(len(by_length))
+    objects = ends[:, [_EXTRINSIC, _PROXY, _MIXED]]
+    extrinsic, proxy = ends[:, _EXTRINSIC], ends[:, _PROXY]
+    n_extrinsic = int(extrinsic.sum())
+    return {
+        "n_options": n,
+        "length_mean": float((by_length * lengths).sum()) / n,
+        "length_median": _median(by_length),
+        "length1_share": _share(by_length[1], n),
+        "head_length1_share": _share(ends[_HEAD, :, 1].sum(), n),
+        "ends": {name: _share(ends[i].sum(), n) for i, name in enumerate(END_REASONS)},
+        "kinds": {name: _share(ends[:, k].sum(), n) for k, name in enumerate(OPTION_KINDS)},
+        "success_rate": _share(ends[_REACHED].sum(), n),
+        "object_success_rate": _share(objects[_REACHED].sum(), objects.sum()),
+        "extrinsic_success_rate": _share(extrinsic[_REACHED].sum(), n_extrinsic),
+        "proxy_success_rate": _share(proxy[_REACHED].sum(), proxy.sum()),
+        "extrinsic_ends": (
+            {name: _share(extrinsic[i].sum(), n_extrinsic) for i, name in enumerate(END_REASONS)}
+            if n_extrinsic
+            else None
+        ),
+    }
 
 
 def initial_state(n_envs: int, history: int, resolution: int, n_labels: int) -> HIEMState:
@@ -201,6 +354,20 @@ class OptionHierarchy:
             ``(n, T, L)``; with ``option_end="invalid"`` a sub-goal is lost when it is in none of them
         :return: per env, whether the sub-goal is reached, lost, and whether the option ended
         """
+        reached, lost, capped, new_sight = self.end_causes(shares, subgoal, option_steps, visible)
+        return reached, lost, reached | lost | capped | new_sight
+
+    def end_causes(
+        self, shares: np.ndarray, subgoal: np.ndarray, option_steps: np.ndarray, visible: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`forced_end`'s causes apart: per env, whether the sub-goal is reached, lost, the option
+        ran ``max_option_steps``, and a "random" option sees a new sub-goal (each may hold with others).
+
+        :param shares: label shares of the current frame ``(n, L)``
+        :param subgoal: running sub-goal per env
+        :param option_steps: atomic actions taken in the running option
+        :param visible: labels visible in each frame of the history ending with the current one ``(n, T, L)``
+        """
         is_object = (subgoal >= 0) & (subgoal != self.random_subgoal)
         share = subgoal_shares(shares, np.maximum(subgoal, 0), self.subgoal_label_ids)
         reached = is_object & (share >= subgoal_thresholds(self.intrinsic_threshold, subgoal, self.subgoal_label_ids))
@@ -211,10 +378,12 @@ class OptionHierarchy:
             lost = is_object & ~seen
         else:
             lost = is_object & (share <= 0.0)
-        ended = reached | lost | ((subgoal >= 0) & (option_steps >= self.max_option_steps))
+        capped = (subgoal >= 0) & (option_steps >= self.max_option_steps)
         if self.random_option_end == "new_sight" and visible is not None:
-            ended |= (subgoal == self.random_subgoal) & appeared_subgoals(visible, self.subgoal_label_ids)
-        return reached, lost, ended
+            new_sight = (subgoal == self.random_subgoal) & appeared_subgoals(visible, self.subgoal_label_ids)
+        else:
+            new_sight = np.zeros_like(capped)
+        return reached, lost, capped, new_sight
 
     def step(
         self,
@@ -228,6 +397,7 @@ class OptionHierarchy:
         record: OptionRecord | None = None,
         high_epsilon: float | None = None,
         proxy_epsilon: float | None = None,
+        counts: OptionCounts | None = None,
     ) -> tuple[np.ndarray, HIEMState, np.ndarray]:
         """One atomic action per env: end/choose options at s_t, then act with the low level.
 
@@ -241,6 +411,8 @@ class OptionHierarchy:
         :param record: where to count the options that end and the sub-goals chosen (None: nowhere)
         :param high_epsilon: exploration rate of the high level (None: ``epsilon``)
         :param proxy_epsilon: exploration rate of the proxy (None: ``epsilon``)
+        :param counts: where to count the options that end by reason, low level and length (None:
+            nowhere); an option running when its episode ends is counted at the episode's next step
         :return: the actions, the new state, and the valid sub-goals at s_t ``(n, G)``
         """
         high_epsilon = epsilon if high_epsilon is None else high_epsilon
@@ -250,8 +422,14 @@ class OptionHierarchy:
         subgoal, option_steps = state.subgoal, state.option_steps
         valid = self.valid_mask(state.visible, shares)
         running = subgoal >= 0
-        reached, _, forced = self.forced_end(shares, subgoal, option_steps, state.visible)
+        reached, lost, capped, new_sight = self.end_causes(shares, subgoal, option_steps, state.visible)
+        forced = reached | lost | capped | new_sight
         ended = running & forced
+        if counts is not None:
+            counts.fit(n)
+            if starts.any():  # the options the episodes' ends cut
+                cut = np.flatnonzero(starts & (before.subgoal >= 0))
+                counts.add(cut, before.subgoal, before.option_steps, _EPISODE, self.random_subgoal)
         depth = unit_float(state.depth, self.device)
         target = th.as_tensor(frame.target, device=self.device)
         by_hand = self.by_hand
@@ -273,16 +451,25 @@ class OptionHierarchy:
                 for i in np.flatnonzero(ended):
                     record.option_lengths.append(int(option_steps[i]))
                     record.option_successes.append(bool(reached[i]))
+            if counts is not None and ended.any():
+                reason = np.full(n, _HEAD)  # the first cause that holds names the end
+                for cause, code in ((new_sight, _NEW_SIGHT), (capped, _CAP), (lost, _LOST), (reached, _REACHED)):
+                    reason[cause] = code
+                rows = np.flatnonzero(ended)
+                counts.add(rows, subgoal, option_steps, reason[rows], self.random_subgoal)
             choose = ~running | ended
             greedy = masked_argmax(q_high, th.as_tensor(valid, device=self.device)).cpu().numpy()
             explore = np.random.rand(n) < (0.0 if deterministic else high_epsilon)
             for i in np.flatnonzero(choose):
                 subgoal[i] = np.random.choice(np.flatnonzero(valid[i])) if explore[i] else greedy[i]
             option_steps[choose] = 0
+            if counts is not None:
+                counts.extrinsic[choose] = 0
             if record is not None:
                 np.add.at(record.subgoal_counts, subgoal[choose], 1)
 
-        actions = self.low_level_actions(state, seg, depth, target, deterministic, epsilon, alpha, proxy_epsilon)
+        ext = None if counts is None else counts.extrinsic  # the running options' Q_l^e steps
+        actions = self.low_level_actions(state, seg, depth, target, deterministic, epsilon, alpha, proxy_epsilon, ext)
         option_steps += 1
         state.episode_steps[:] += 1
         return actions, state, valid
@@ -313,6 +500,7 @@ class OptionHierarchy:
         epsilon: float,
         alpha: float,
         proxy_epsilon: float | None = None,
+        extrinsic_steps: np.ndarray | None = None,
     ) -> np.ndarray:
         """The low level's atomic action per env for its running sub-goal.
 
@@ -326,6 +514,7 @@ class OptionHierarchy:
         :param epsilon: exploration rate of the extrinsic low level
         :param alpha: probability of acting with the proxy
         :param proxy_epsilon: exploration rate of the proxy (None: ``epsilon``)
+        :param extrinsic_steps: ``(n,)`` counts, incremented where Q_l^e (not the proxy) acts (None: none)
         """
         n, n_actions = len(state.subgoal), self.policy.n_actions
         subgoal = th.as_tensor(state.subgoal, device=self.device)
@@ -336,6 +525,8 @@ class OptionHierarchy:
             use_proxy = np.random.rand(n) < alpha
             rate = np.where(use_proxy, epsilon if proxy_epsilon is None else proxy_epsilon, epsilon)
             explore = np.random.rand(n) < rate
+        if extrinsic_steps is not None:
+            extrinsic_steps += ~use_proxy
         is_random = state.subgoal == self.random_subgoal
         actions = np.random.randint(n_actions, size=n)
         channel = None if seg is None else self.policy.subgoal_channel(seg, subgoal)
@@ -362,4 +553,14 @@ class OptionHierarchy:
         return actions
 
 
-__all__ = ["HIEMState", "OptionHierarchy", "OptionRecord", "initial_state", "push"]
+__all__ = [
+    "END_REASONS",
+    "OPTION_KINDS",
+    "HIEMState",
+    "OptionCounts",
+    "OptionHierarchy",
+    "OptionRecord",
+    "initial_state",
+    "option_summary",
+    "push",
+]

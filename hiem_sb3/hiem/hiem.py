@@ -453,6 +453,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self._option_lengths: deque[int] = deque(maxlen=1000)
         self._option_successes: deque[bool] = deque(maxlen=1000)
         self._subgoal_counts = np.zeros(self.n_subgoals, dtype=np.int64)
+        # how options end: the training loop's, and predict's (evaluations) apart
+        self._options, self._eval_options = acting.OptionCounts(self.n_envs), acting.OptionCounts()
         self._n_calls = 0
         self._reduced_maps = acting.ReducedMaps()  # the training loop's, kept from step to step
 
@@ -551,8 +553,19 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         frame, shares = self._frame(obs)
         stats = OptionRecord(self._option_lengths, self._option_successes, self._subgoal_counts) if record else None
         hierarchy = self._hierarchy(getattr(self, "_reduced_maps", None) if record else None)
+        counts = getattr(self, "_options" if record else "_eval_options", None)
         actions, state, self._last_valid = hierarchy.step(
-            frame, shares, state, episode_start, deterministic, epsilon, alpha, stats, high_epsilon, proxy_epsilon
+            frame,
+            shares,
+            state,
+            episode_start,
+            deterministic,
+            epsilon,
+            alpha,
+            stats,
+            high_epsilon,
+            proxy_epsilon,
+            counts,
         )
         return actions, state
 
@@ -962,7 +975,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
     # --------------------------------------------------------------- save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_last_valid", "_learner", "_due_target_updates", "_reduced_maps"]
+        excluded = ["_last_valid", "_learner", "_due_target_updates", "_reduced_maps", "_options", "_eval_options"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return [

@@ -29,11 +29,27 @@ def _mean_std(values: Sequence[Any]) -> tuple[float | None, float | None]:
     return float(np.mean(known)), (float(np.std(known)) if len(known) > 1 else None)
 
 
+def _mean_nested(values: Sequence[Any]) -> Any:
+    """Mean over seeds of nested dicts of numbers (:func:`~hiem_sb3.hiem.acting.option_summary`'s),
+    leaf by leaf over the seeds that have it; None where none has."""
+    dicts = [v for v in values if isinstance(v, dict)]
+    if not dicts:
+        return _mean_std(values)[0]
+    keys = list(dict.fromkeys(k for d in dicts for k in d))
+    return {k: _mean_nested([d.get(k) for d in dicts]) for k in keys}
+
+
 def _mean_curve(curves: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any]]:
-    """Point-by-point mean over seeds (the points every seed has)."""
+    """Point-by-point mean over seeds (the points every seed has), option statistics included."""
     n = min((len(c) for c in curves), default=0)
     keys = ("timesteps", "episodes", "wall_s", "spl", "success_rate")
-    return [{k: _mean_std([c[i].get(k) for c in curves])[0] for k in keys} for i in range(n)]
+    points = []
+    for i in range(n):
+        point = {k: _mean_std([c[i].get(k) for c in curves])[0] for k in keys}
+        if any("options" in c[i] for c in curves):
+            point["options"] = _mean_nested([c[i].get("options") for c in curves])
+        points.append(point)
+    return points
 
 
 def summarize_row(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -49,12 +65,16 @@ def summarize_row(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         for metric in METRIC_KEYS:
             mean, std = _mean_std([r["protocols"][name][metric] for r in runs])
             stats[metric], stats[f"{metric}_std"] = mean, std
+        if any("options" in r["protocols"][name] for r in runs):
+            stats["options"] = _mean_nested([r["protocols"][name].get("options") for r in runs])
         protocols[name] = stats
     hierarchy: dict[str, Any] = {}
     for metric in ("option_length_mean", "intrinsic_success_rate"):
         mean, std = _mean_std([r.get("hierarchy", {}).get(metric) for r in runs])
         if mean is not None:
             hierarchy[metric], hierarchy[f"{metric}_std"] = mean, std
+    if any("options" in r.get("hierarchy", {}) for r in runs):
+        hierarchy["options"] = _mean_nested([r.get("hierarchy", {}).get("options") for r in runs])
     table = protocols[next(iter(first["protocols"]))]
     return {
         "key": first["key"],
@@ -119,7 +139,46 @@ def make_table(rows: Sequence[dict[str, Any]]) -> str:
             f"| {r['label']} | " + " | ".join(cells) + f" | {_pm(h, 'option_length_mean', 1)} "
             f"| {_pm(h, 'intrinsic_success_rate')} |"
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _options_table(rows, names[0] if names else None)) + "\n"
+
+
+def _options_cells(summary: dict[str, Any] | None) -> str:
+    """Mean length, share of one-step options, share ended by the termination head, by the cap,
+    and Q_l^e's object options reached, of one :func:`~hiem_sb3.hiem.acting.option_summary`."""
+    s = summary or {}
+    ends = s.get("ends") or {}
+    return " | ".join(
+        (
+            _fmt(s.get("length_mean"), 1),
+            _fmt(s.get("length1_share")),
+            _fmt(ends.get("head")),
+            _fmt(ends.get("cap")),
+            _fmt(s.get("extrinsic_success_rate")),
+        )
+    )
+
+
+def _options_table(rows: Sequence[dict[str, Any]], protocol: str | None) -> list[str]:
+    """How the HIEM-class rows' options ended over all their training and in the ``protocol``
+    evaluation (none when no row has option statistics)."""
+    with_options = [r for r in rows if "options" in r.get("hierarchy", {})]
+    if not with_options or protocol is None:
+        return []
+    columns = ("length", "length 1", "head", "cap", "Q_l^e reached")
+    header = [f"{when}: {column}" for when in ("training", "eval") for column in columns]
+    lines = [
+        "",
+        "HIEM's options over all of training and in the evaluation (authors' protocol): mean length, share of "
+        "one-step options, share ended by the termination head and by the cap (max_option_steps), share of "
+        "Q_l^e's object options reaching their sub-goal:",
+        "",
+        "| Method | " + " | ".join(header) + " |",
+        "| --- |" + " ---: |" * len(header),
+    ]
+    for r in with_options:
+        evaluation = r["protocols"].get(protocol, {}).get("options")
+        lines.append(f"| {r['label']} | {_options_cells(r['hierarchy']['options'])} | {_options_cells(evaluation)} |")
+    return lines
 
 
 _COLORS = [

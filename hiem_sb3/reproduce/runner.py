@@ -29,6 +29,7 @@ from hiem_sb3.common.checkpoints import (
 )
 from hiem_sb3.common.evaluation import Episode, evaluate, exploration
 from hiem_sb3.common.metrics import METRIC_KEYS, EpisodeRecord, summarize
+from hiem_sb3.hiem.acting import OptionCounts, option_summary
 from hiem_sb3.reproduce.building import base_vec_env, build_model, make_env, make_vec
 from hiem_sb3.reproduce.settings import FIGURE_METHODS, PROTOCOLS, MethodSpec, Settings, _clean
 
@@ -85,10 +86,13 @@ def evaluate_batch(
     :param episodes: the fixed episodes
     :param deterministic: passed to ``predict``
     :param exploration_rate: epsilon of the epsilon-greedy models (None: left alone)
-    :return: :func:`evaluate`'s dict
+    :return: :func:`evaluate`'s dict; for HIEM-class models also ``"options"``, the
+        :func:`~hiem_sb3.hiem.acting.option_summary` of the recorded episodes' options
     """
     base, n = base_vec_env(venv), venv.num_envs
     records: list[EpisodeRecord] = []
+    counts: OptionCounts | None = getattr(model, "_eval_options", None)  # where HIEM's predict counts options
+    counted = None if counts is None else counts.ends.copy()
     with exploration(model, exploration_rate), evaluation_alpha(model):
         for lo in range(0, len(episodes), n):
             chunk = list(episodes[lo : lo + n])
@@ -101,10 +105,15 @@ def evaluate_batch(
             ended: list[EpisodeRecord | None] = [None] * len(chunk)
             steps = np.zeros(n, dtype=np.int64)
             starts, state = np.ones(n, dtype=bool), None
+            playing = np.arange(n) < len(chunk)  # envs whose recorded episode ran in the last step
             while any(r is None for r in ended):
+                if counts is not None:
+                    counts.fit(n)
+                    counts.active = playing  # the options of the episodes played on are not counted
                 actions, state = model.predict(obs, state=state, episode_start=starts, deterministic=deterministic)
                 obs, _, dones, infos = venv.step(np.asarray(actions).reshape(n))
                 steps += 1
+                playing = np.array([r is None for r in ended] + [False] * (n - len(chunk)))
                 for i in np.flatnonzero(dones[: len(chunk)]).tolist():
                     if ended[i] is None:
                         info = infos[i]
@@ -116,8 +125,14 @@ def evaluate_batch(
                             start_pose=chunk[i].start_pose,
                         )
                 starts = np.asarray(dones, dtype=bool)
+            if counts is not None and state is not None:  # no step follows the episodes that ended last
+                counts.end_episodes(state, playing, model.random_subgoal)
+                counts.active = None
             records.extend(r for r in ended if r is not None)
-    return summarize(records)
+    metrics = summarize(records)
+    if counts is not None and counted is not None:
+        metrics["options"] = option_summary(counts.ends - counted)
+    return metrics
 
 
 class ProgressCallback(BaseCallback):
@@ -158,6 +173,10 @@ class CurveCallback(ObjectSearchEvalCallback):
     is measured, so that a long run's curve can be read (or committed) while it grows; the file is
     started afresh with the callback, and rewritten with the restored points on a resume.
 
+    For HIEM-class models a point also has ``"options"``: how the options ended, their lengths and
+    how often they reached their sub-goal (:func:`~hiem_sb3.hiem.acting.option_summary`), ``"eval"``
+    in the point's evaluation episodes and ``"train"`` in training since the previous point.
+
     :param eval_env: a VecEnv of ``len(episodes)`` sub-envs (or fewer: played in chunks)
     :param eval_freq: frames between evaluations (unless ``eval_freq_episodes``)
     :param episodes: the fixed curve episodes
@@ -195,6 +214,7 @@ class CurveCallback(ObjectSearchEvalCallback):
         self.eval_wall = 0.0
         self.curve: list[dict[str, Any]] = []
         self.curve_path = Path(log_path) / CURVE_FILE
+        self._train_options: np.ndarray | None = None  # the training options' counts at the last point
         self._write_curve_file()
 
     def _write_curve_file(self) -> None:
@@ -215,23 +235,35 @@ class CurveCallback(ObjectSearchEvalCallback):
 
         :param init: the run's stage init record (kept with the checkpoint, for the result)
         """
+        counts = _option_counts(self.model)
+        options = None
+        if counts is not None:
+            at_last_point = None if self._train_options is None else self._train_options.copy()
+            options = {"counts": counts.state(), "at_last_point": at_last_point}
         return {
             "curve": self.curve,
             "n_episodes": self.n_episodes,
             "last_eval_episodes": self._last_eval_episodes,
             "train_wall": self.train_wall(),
             "init": init,
+            "options": options,
         }
 
-    def set_extra_state(self, state: dict[str, Any]) -> dict[str, Any] | None:
+    def set_extra_state(self, state: dict[str, Any], model: Any = None) -> dict[str, Any] | None:
         """Restore :meth:`extra_state` (and ``curve.jsonl``, to its points); returns the run's ``init`` record.
 
         :param state: from :meth:`extra_state`
+        :param model: the checkpoint's model, whose option counts come back too (None: left alone)
         """
         self.curve = list(state["curve"])
         self.n_episodes = int(state["n_episodes"])
         self._last_eval_episodes = int(state.get("last_eval_episodes", 0))
         self.start, self.eval_wall = time.perf_counter() - float(state["train_wall"]), 0.0
+        options, counts = state.get("options"), _option_counts(model)  # (an older checkpoint has no options)
+        if options is not None and counts is not None:
+            counts.set_state(options["counts"])
+            at_last_point = options["at_last_point"]
+            self._train_options = None if at_last_point is None else np.array(at_last_point, dtype=np.int64)
         self._write_curve_file()
         init: dict[str, Any] | None = state["init"]
         return init
@@ -263,6 +295,11 @@ class CurveCallback(ObjectSearchEvalCallback):
             "spl": metrics["spl"],
             "success_rate": metrics["success_rate"],
         }
+        counts = _option_counts(self.model)
+        if counts is not None:
+            since = counts.ends if self._train_options is None else counts.ends - self._train_options
+            point["options"] = {"eval": metrics.get("options"), "train": option_summary(since)}
+            self._train_options = counts.ends.copy()
         self.curve.append(point)
         with open(self.curve_path, "a") as f:
             f.write(json.dumps(_clean(point)) + "\n")
@@ -354,15 +391,24 @@ def _rounded(budget: int, target: int) -> str:
     return "" if target == budget else f" (the budget {budget} rounded up to whole rollouts)"
 
 
+def _option_counts(model: Any) -> OptionCounts | None:
+    """Where a HIEM-class model counts its training options (None: another model)."""
+    counts = getattr(model, "_options", None)
+    return counts if isinstance(counts, OptionCounts) else None
+
+
 def _hierarchy_stats(model: Any) -> dict[str, Any]:
-    """Mean option length and intrinsic success rate of HIEM's last (up to 1,000) training options."""
+    """Mean option length and intrinsic success rate of HIEM's last (up to 1,000) training options,
+    and ``"options"``: the :func:`~hiem_sb3.hiem.acting.option_summary` of all its training options."""
     lengths, successes = getattr(model, "_option_lengths", None), getattr(model, "_option_successes", None)
     if not lengths:
         return {}
+    counts = _option_counts(model)
     return {
         "option_length_mean": float(np.mean(lengths)),
         "intrinsic_success_rate": float(np.mean(successes)) if successes else None,
         "n_options": len(lengths),
+        **({} if counts is None else {"options": option_summary(counts.ends)}),
     }
 
 
@@ -468,7 +514,7 @@ def run_method(
             del model
             model = cls.load(checkpoint / "model.zip", env=train_env, device=device)
             start_frames = restore_checkpoint(model, train_env, eval_cb, checkpoint, who="hiem-reproduce")
-            init = eval_cb.set_extra_state(checkpoint_extra(checkpoint))
+            init = eval_cb.set_extra_state(checkpoint_extra(checkpoint), model)
             print(f"{spec.label}, seed {seed}: resumed at {start_frames} frames ({checkpoint})", flush=True)
         target = trained_frames(model, spec.timesteps, start_frames)
         budget = f"{spec.episodes} episodes (at most {target} frames)" if spec.episodes else f"{target} frames"
@@ -530,7 +576,9 @@ def run_method(
             "train_wall_s": train_wall,
             "eval_wall_s": eval_wall,
             "metrics": {k: table[k] for k in (*METRIC_KEYS, "n_episodes", "per_target")},
-            "protocols": {n: {k: m[k] for k in (*METRIC_KEYS, "n_episodes")} for n, m in protocols.items()},
+            "protocols": {
+                n: {k: m[k] for k in (*METRIC_KEYS, "n_episodes", "options") if k in m} for n, m in protocols.items()
+            },
             "hierarchy": stats,
             "init": init,
             "episodes": table["episodes"],
