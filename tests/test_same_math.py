@@ -583,3 +583,14 @@ def test_the_shallow_image_transpose_gives_sb3s_observations(tmp_path: Any) -> N
     assert model.env.observation_space == sb3.observation_space
     model.save(tmp_path / "m.zip")
     HIEM.load(tmp_path / "m.zip", env=make_vec_env(TaskEnv, n_envs=3, seed=0))
+
+
+def test_the_buffers_sub_goal_channels_are_the_gathered_ones() -> None:
+    from hiem_sb3.common.buffers import shared_history
+
+    model = filled(vec_model())
+    np.random.seed(5)
+    data = model.replay_buffer.sample(64)
+    both = shared_history(data.seg, data.next_seg)
+    assert both is not None and (data.subgoals == model.random_subgoal).any()
+    assert th.equal(data.channel, model.policy.subgoal_channel(both, data.subgoals))

@@ -73,6 +73,9 @@ class HIEMReplayBufferSamples(NamedTuple):
     valid: th.Tensor  # (B, G) bool, valid sub-goals in s
     next_valid: th.Tensor  # (B, G) bool, valid sub-goals in s'
     returns: th.Tensor  # (B,) float, discounted extrinsic return observed from s (0 until the episode ends)
+    #: (B, T + 1, r, r) float: the running sub-goal's label channel of the T + 1 frames of s and s' (zeros for
+    #: "random"), where the buffer knows the sub-goals' labels (``subgoal_label_ids``); else ``(B, 0)``
+    channel: th.Tensor | None = None
 
 
 class HIEMReplayBuffer(ReplayBuffer):
@@ -97,6 +100,9 @@ class HIEMReplayBuffer(ReplayBuffer):
     :param hindsight_fraction: share of sampled rows replayed for another target of the scene, with
         that target's reward, termination and observed return (0: none, the paper's)
     :param future_fraction: share of the relabelled rows that take a target their episode reached
+    :param subgoal_label_ids: label id of each object sub-goal (the last sub-goal, "random", has
+        none): samples then carry each row's sub-goal channel (``channel``), gathered from the
+        uint8 frames, which spares the learner gathering it from the float maps
     """
 
     def __init__(
@@ -115,6 +121,7 @@ class HIEMReplayBuffer(ReplayBuffer):
         target_ids: tuple[int, ...] = (),
         hindsight_fraction: float = 0.0,
         future_fraction: float = 0.5,
+        subgoal_label_ids: tuple[int, ...] = (),
     ) -> None:
         if optimize_memory_usage:
             raise ValueError("HIEMReplayBuffer shares frames already; optimize_memory_usage must be False")
@@ -170,6 +177,11 @@ class HIEMReplayBuffer(ReplayBuffer):
         self.hindsight_fraction, self.future_fraction = float(hindsight_fraction), float(future_fraction)
         self.hits = np.zeros((buffer_size, n), dtype=np.int64)
         self.to_hit = np.full((buffer_size, n, self.target_ids.size), NOT_REACHED, dtype=np.uint16)
+        # label of each sub-goal index, -1 for "random" (and any index past the objects')
+        self.subgoal_labels = np.full(self.n_subgoals, -1, dtype=np.int64)
+        ids = np.asarray(subgoal_label_ids, dtype=np.int64)[: self.n_subgoals - 1]
+        self.subgoal_labels[: len(ids)] = ids
+        self._channels = len(ids) > 0
         self._frame_pos = np.zeros(n, dtype=np.int64)
         self._history = np.zeros((n, history), dtype=np.int32)
         self._episode_start = np.ones(n, dtype=bool)
@@ -193,8 +205,8 @@ class HIEMReplayBuffer(ReplayBuffer):
         # per row: 2 x history int32 frame indices, 3 int16, 5 float32, 2 bool, 2 x n_subgoals bool, int64 hits,
         # uint16 steps to each target
         rows = buffer_size * n_envs * (8 * history + 6 + 20 + 2 + 2 * n_subgoals + 8 + 2 * n_targets)
-        # + ring positions, history, episode starts; the target ids and their slot per label
-        return int(frames + rows + n_envs * (4 * history + 8 + 1) + 8 * (n_targets + n_labels))
+        # + ring positions, history, episode starts; the target ids and their slot per label; the sub-goals' labels
+        return int(frames + rows + n_envs * (4 * history + 8 + 1) + 8 * (n_targets + n_labels + n_subgoals))
 
     def memory_bytes(self) -> int:
         """Bytes held by the buffer's arrays (allocated, whether filled or not)."""
@@ -322,6 +334,8 @@ class HIEMReplayBuffer(ReplayBuffer):
             "valid": ((self.n_subgoals,), self.valid.dtype),
             "next_valid": ((self.n_subgoals,), self.next_valid.dtype),
         }
+        if self._channels:
+            per_transition["channel"] = ((t + 1, r, r), self.frame_seg.dtype)
         scalars = {name: ((), getattr(self, name).dtype) for name in _RAW_SCALARS}
         return {name: ((b, *shape), np.dtype(dtype)) for name, (shape, dtype) in {**per_transition, **scalars}.items()}
 
@@ -339,6 +353,11 @@ class HIEMReplayBuffer(ReplayBuffer):
         }
         for name in _RAW_SCALARS:
             raw[name] = getattr(self, name)[batch_inds, envs]
+        if self._channels:  # the sub-goal's channel of each frame, zeros for "random"
+            labels = self.subgoal_labels[raw["subgoals"].astype(np.int64)]
+            channel = self.frame_seg[frames, envs[:, None], :, :, np.maximum(labels, 0)[:, None]]
+            channel[labels < 0] = 0
+            raw["channel"] = channel
         if self.hindsight_fraction > 0:
             self._relabel(raw, batch_inds, envs)
         return raw
@@ -401,6 +420,11 @@ class HIEMReplayBuffer(ReplayBuffer):
             valid=th.as_tensor(raw["valid"], device=self.device),
             next_valid=th.as_tensor(raw["next_valid"], device=self.device),
             returns=f32(raw["returns"]),
+            channel=(
+                unit_float(raw["channel"], self.device)
+                if "channel" in raw
+                else th.zeros((len(raw["subgoals"]), 0), device=self.device)
+            ),
         )
 
     def _get_samples(  # type: ignore[override]

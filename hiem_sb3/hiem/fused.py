@@ -382,8 +382,11 @@ def _gradient_step(m: Any, data: Any, learns: Learning) -> tuple[dict[str, th.Te
         nets.append(high)
         _high_backward(high, d_heads, trunk, pair, inputs, seg_rows, trunk_rows, m.use_termination)
 
-    # the low levels read the sub-goal's label channel
-    channels = policy.subgoal_channel(inputs.seg, sg).reshape(batch, -1)
+    # the low levels read the sub-goal's label channel (the buffer's, or gathered from the maps)
+    gathered = getattr(data, "channel", None)
+    if gathered is None or gathered.dim() != 4 or gathered.shape[1] != inputs.seg.shape[1]:
+        gathered = policy.subgoal_channel(inputs.seg, sg)
+    channels = gathered.reshape(batch, -1)
     channel, next_channel = _rows(channels, inputs)
     is_object = (sg != m.random_subgoal).float()
     actions = data.actions

@@ -429,6 +429,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
                 "future_fraction": self.future_fraction,
                 **self.replay_buffer_kwargs,
             }
+        if self.replay_buffer_class is None or issubclass(self.replay_buffer_class, HIEMReplayBuffer):
+            # the samples carry each row's sub-goal channel, gathered from the uint8 frames
+            ids = tuple(int(i) for i in self.policy.subgoal_label_ids)
+            self.replay_buffer_kwargs = {"subgoal_label_ids": ids, **self.replay_buffer_kwargs}
         self._setup_replay(self.policy.n_subgoals)
         if np.ndim(self.intrinsic_threshold) == 1 and len(self.intrinsic_threshold) != self.n_labels:  # type: ignore[arg-type]
             raise ValueError(
