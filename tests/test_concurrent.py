@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -181,6 +183,86 @@ def test_ctrl_c_reaches_the_acting_process_and_the_learners_state_comes_back() -
     assert words[0] == "interrupted", out
     updates = int(words[1])
     assert updates > 0 and out.split(maxsplit=2)[2].startswith(f"[{float(updates)}] 0"), out
+
+
+PARENT_KILL_SCRIPT = """
+import os, sys, time
+from stable_baselines3.common.callbacks import BaseCallback
+from hiem_sb3 import HIEM
+from hiem_sb3.common import concurrent
+from tests.test_concurrent import vec_model
+
+def busy(self, batches):  # in the learner: an update that does not end
+    print(os.getpid(), flush=True)
+    time.sleep(120)
+
+class Ready(BaseCallback):  # in the acting process, while the learner waits for the next request
+    def _on_step(self):
+        if self.num_timesteps == 300:
+            print(self.model._learner._process.pid, flush=True)
+            time.sleep(120)  # the hard kill arrives here
+        return True
+
+callback = None
+if sys.argv[1] == "busy":  # only the parent-death signal can end the learner
+    HIEM._gradient_steps = busy
+else:  # only the closed pipe can tell the waiting learner
+    concurrent._die_with_parent = lambda parent: None
+    concurrent.PARENT_POLL_S = 3600.0
+    callback = Ready()
+vec_model(concurrent_learner=True).learn(100_000, callback=callback)
+"""
+
+
+def process_state(pid: int) -> str | None:
+    """The state letter of process ``pid`` in /proc (Z: a zombie), None once it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return None
+    return stat.rsplit(")", 1)[1].split()[0]  # after the command name, which may hold spaces
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; the parent-death signal is Linux's")
+@pytest.mark.parametrize("how", ["busy", "waiting"])
+def test_a_hard_killed_acting_process_takes_its_learner_along(how: str) -> None:
+    # a SIGKILL runs no clean-up in the acting process: the learner must end by itself (mid-update:
+    # by the parent-death signal; waiting for a request: at the closed pipe) instead of living on,
+    # holding memory and the caller's stdout (a `| tee` would hang)
+    root = Path(__file__).resolve().parent.parent
+    with subprocess.Popen(
+        [sys.executable, "-c", PARENT_KILL_SCRIPT, how],
+        cwd=root,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    ) as child:
+        assert child.stdout is not None
+        try:
+            learner = int(child.stdout.readline())
+            assert process_state(learner) not in (None, "Z"), "the learner is not running"
+            os.kill(child.pid, signal.SIGKILL)  # the acting process only
+            child.wait(timeout=30)
+            deadline = time.monotonic() + 10
+            # an orphan goes to init (or a subreaper), which reaps it: gone, or a zombie until then
+            while (state := process_state(learner)) not in (None, "Z") and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert state in (None, "Z"), f"the learner outlived the acting process (state {state})"
+            child.stdout.read()  # and the caller's pipe closed (EOF): nothing holds it any more
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.pid, signal.SIGKILL)  # the learner, on a failure
+
+
+def test_the_waiting_learner_stops_once_re_parented(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the check that needs neither the death signal nor the pipe's end (another fork may hold it)
+    monkeypatch.setattr(concurrent, "PARENT_POLL_S", 0.01)
+    ours, theirs = mp.Pipe()
+    theirs.send(("stop",))
+    assert concurrent._next_message(ours, parent=os.getppid()) == ("stop",)
+    assert concurrent._next_message(ours, parent=os.getppid() + 1) is None  # no message: it checks the parent
+    theirs.close()
+    assert concurrent._next_message(ours, parent=os.getppid()) is None  # the pipe's end
 
 
 class LaggedHIEM(HIEM):

@@ -27,14 +27,22 @@ The acting process's optimisers and target networks are brought up to date when 
 batch slots take ``2 x gradient_steps x batch_size`` transitions of uint8 maps (43 MB at
 ``train_freq=25, gradient_steps=16, batch_size=64`` with 41 labels at 10 x 10), checked against
 the memory available before the fork.
+
+The learner ends with the acting process, however that ends (a ``SIGKILL`` runs no clean-up):
+it waits on a pipe whose other end only the acting process holds (so the acting process's death
+is an end of file), checks that its parent is still the same as it waits, and on Linux the kernel
+kills it when its parent dies, in the middle of an update too (``PR_SET_PDEATHSIG``). So it holds
+its memory and the caller's stdout and stderr (a ``| tee``, a test runner) no longer than that.
 """
 
 from __future__ import annotations
 
+import ctypes
 import mmap
 import multiprocessing as mp
 import os
 import signal
+import sys
 import traceback
 from collections.abc import Iterator
 from multiprocessing.connection import Connection
@@ -48,6 +56,10 @@ from hiem_envs.memory import check_memory
 
 #: batch slots in shared memory: the acting process fills one while the learner reads the other
 N_SLOTS = 2
+#: seconds between the waiting learner's checks that the acting process is still its parent
+PARENT_POLL_S = 0.5
+#: prctl's option "signal me when my parent dies" (linux/prctl.h)
+PR_SET_PDEATHSIG = 1
 
 
 class LearnerHost(Protocol):
@@ -144,13 +156,45 @@ def _batches(model: Any, slot: _Slot, raw: list[dict[str, np.ndarray]] | None, n
         yield buffer.samples_from_raw(raw[k] if raw is not None else slot.read(k))
 
 
-def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) -> None:
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux; elsewhere nothing).
+
+    The signal comes when the thread that forked this process ends: ``learn`` forks and closes the
+    learner in its own thread, which outlives it.
+
+    :param parent: the pid of the acting process (if it died already, this process ends here)
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):  # no prctl in this libc: the pipe and the parent checks remain
+            pass
+    if os.getppid() != parent:  # it died before the signal was set
+        os._exit(0)
+
+
+def _next_message(conn: Connection, parent: int) -> tuple[Any, ...] | None:
+    """The acting process's next request, or None once it is gone (its pipe closed, or this process
+    re-parented).
+
+    :param conn: the learner's end of the pipe
+    :param parent: the pid of the acting process
+    """
+    while not conn.poll(PARENT_POLL_S):
+        if os.getppid() != parent:
+            return None
+    try:
+        return conn.recv()
+    except EOFError:
+        return None
+
+
+def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot], parent: int) -> None:
     """The learner's loop (in the forked child)."""
     model._learner = None
     modules = _online(model.policy)
     try:
-        while True:
-            message = conn.recv()
+        while (message := _next_message(conn, parent)) is not None:
             kind = message[0]
             if kind == "train":
                 _, slot, raw, n_batches, settings, lr, target_updates = message
@@ -169,17 +213,25 @@ def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) 
             else:  # "stop"
                 conn.send(("stopped", None))
                 return
+    except (BrokenPipeError, ConnectionResetError):
+        return  # the acting process is gone: nobody to answer
     except Exception:
         conn.send(("error", traceback.format_exc()))
 
 
-def _child(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot]) -> None:
+def _child(
+    model: Any, conn: Connection, parent_conn: Connection, parent: int, shared: th.Tensor, slots: list[_Slot]
+) -> None:
     try:
+        # the fork's copy of the acting process's end: while this process held it, the acting process's
+        # death closed no pipe, and this process waited for a request forever
+        parent_conn.close()
+        _die_with_parent(parent)
         # Ctrl-C reaches the whole process group: the acting process handles it and then asks for
         # this process's state, so the learner must outlive it
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         th.set_num_threads(1)
-        _serve(model, conn, shared, slots)
+        _serve(model, conn, shared, slots, parent)
     finally:
         conn.close()
         os._exit(0)  # the fork's copies of envs and loggers are the parent's: no clean-up here
@@ -211,7 +263,11 @@ class ConcurrentLearner:
         self._conn, child_conn = context.Pipe()
         self._pending = False
         self._broken = False  # the learner failed or vanished: nothing more to ask of it
-        self._process = context.Process(target=_child, args=(model, child_conn, self._shared, self._slots), daemon=True)
+        self._process = context.Process(
+            target=_child,
+            args=(model, child_conn, self._conn, os.getpid(), self._shared, self._slots),
+            daemon=True,
+        )
         self._process.start()
         child_conn.close()
 
