@@ -2,7 +2,7 @@
 
 The oracles, the imitation teachers and :class:`~hiem_sb3.privileged.OraclePolicy` moved from
 ``hiem_sb3.common`` to :mod:`hiem_sb3.privileged`. The old paths still work, but ``hiem_sb3.common``
-itself must not import the privileged package (the boundary ``tests/test_imitation.py`` checks),
+itself must not import the privileged package (the boundary ``tests/test_privileged.py`` checks),
 so the aliases are served from here, installed by ``hiem_sb3/__init__.py``:
 
 - old *modules* (``hiem_sb3.common.oracles``, ``hiem_sb3.common.imitation``): a finder on
@@ -53,6 +53,7 @@ class _AliasLoader(importlib.abc.Loader):
 
     def __init__(self, new_name: str) -> None:
         self.new_name = new_name
+        self._own_spec: importlib.machinery.ModuleSpec | None = None
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
         """The new module, imported if needed.
@@ -60,13 +61,18 @@ class _AliasLoader(importlib.abc.Loader):
         :param spec: the old name's spec
         """
         _warn(spec.name, self.new_name)
-        return importlib.import_module(self.new_name)
+        module = importlib.import_module(self.new_name)
+        self._own_spec = module.__spec__
+        return module
 
     def exec_module(self, module: ModuleType) -> None:
-        """Nothing to run: the new module was executed when it was imported.
+        """Nothing to run (the new module was executed when it was imported) but to give the module
+        its own ``__spec__`` back: importlib set it to the old name's (``importlib.reload`` reads it).
 
         :param module: the new module
         """
+        if self._own_spec is not None:
+            module.__spec__ = self._own_spec
 
 
 class MovedModuleFinder(importlib.abc.MetaPathFinder):

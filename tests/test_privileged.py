@@ -181,6 +181,7 @@ def test_old_module_paths_warn_and_give_the_same_module(old: str, new: str, monk
         module = importlib.import_module(old)
     assert module is importlib.import_module(new)
     assert sys.modules[old] is module
+    assert module.__spec__.name == new  # the alias import leaves the module's own spec
     assert all(getattr(module, name) is getattr(importlib.import_module(new), name) for name in module.__all__)
 
 

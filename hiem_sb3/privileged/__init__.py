@@ -12,7 +12,7 @@ training an RL row:
 
 The boundary is one-way: this package imports :mod:`hiem_sb3.common`, but nothing under
 ``hiem_sb3.common``, ``hiem_sb3.hiem``, ``hiem_sb3.dqn`` or ``hiem_sb3.option_critic`` imports this
-package (``tests/test_imitation.py`` reads every such module's imports). The submodules load on
+package (``tests/test_privileged.py`` reads every such module's imports). The submodules load on
 demand, so importing :class:`OraclePolicy` does not load the teachers.
 """
 
