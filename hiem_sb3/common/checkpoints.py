@@ -176,12 +176,18 @@ ROLLOUT_ATTRIBUTES = (
 
 
 def rollout_state(model: BaseAlgorithm) -> dict[str, Any]:
-    """The :data:`ROLLOUT_ATTRIBUTES` the model has, copied."""
+    """The :data:`ROLLOUT_ATTRIBUTES` the model has, copied.
+
+    :param model: the model being trained
+    """
     return {k: copy.deepcopy(getattr(model, k)) for k in ROLLOUT_ATTRIBUTES if hasattr(model, k)}
 
 
 def rng_state(model: BaseAlgorithm) -> dict[str, Any]:
-    """Every random generator a training step draws from (Python, numpy, torch and CUDA, the action space)."""
+    """Every random generator a training step draws from (Python, numpy, torch and CUDA, the action space).
+
+    :param model: the model whose action space's generator is saved too
+    """
     return {
         "python": random.getstate(),
         "numpy": np.random.get_state(),

@@ -152,11 +152,12 @@ def _saved_data(path: str | Path | io.BufferedIOBase) -> dict[str, Any] | None:
 
 
 class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
-    """Base of :class:`~hiem_sb3.HIEM` and :class:`~hiem_sb3.OptionCritic`.
+    """Base of :class:`~hiem_sb3.HIEM`, :class:`~hiem_sb3.OptionCritic` and :class:`~hiem_sb3.HindsightDQN`.
 
-    Both read the ``segmentation``, ``depth`` and ``target`` observations, downsample them to
-    per-label maps (:func:`~hiem_sb3.common.frames.make_frame`), keep a frame history in the
-    ``state`` that ``predict`` returns, and store frames once in a :class:`HIEMReplayBuffer`.
+    Each reads the ``segmentation``, ``depth`` and ``target`` observations, downsamples them to
+    per-label maps (:func:`~hiem_sb3.common.frames.make_frame`), keeps a frame history in the
+    ``state`` that ``predict`` returns, and stores frames once in its replay buffer (a
+    :class:`HIEMReplayBuffer`; HindsightDQN's ``HindsightReplayBuffer``).
     Subclasses build their policy in ``_setup_model`` and then call :meth:`_setup_replay`. Each
     takes these arguments in its own signature, with its own defaults, and hands them on with
     ``super().__init__(policy, env, **base_arguments(locals()))`` (:func:`base_arguments`).

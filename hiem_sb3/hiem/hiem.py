@@ -104,7 +104,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
       ``"invalid"`` (theirs); ``"lost"``: as soon as it leaves the current frame (ours before).
       The "random" option (``random_option_end``). Authors: ``max_option_steps`` random actions.
       Default ``"new_sight"``: it also ends as soon as a sub-goal comes into view (issue 18, the
-      oracle ceiling in README's "oracle decomposition"); ``"steps"``: theirs.
+      oracle ceiling in docs/reproducing.md, "Where the hierarchy fails"); ``"steps"``: theirs.
     - *Sub-goal space*. Authors: objects. Default (issue 18): objects and door frames, a door
       frame reached only in or at its doorway (:func:`~hiem_sb3.common.subgoals.default_subgoal_label_ids`,
       :func:`~hiem_sb3.common.subgoals.default_intrinsic_thresholds`); theirs:
@@ -886,6 +886,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
         The networks are evaluated here; the equations are :mod:`hiem_sb3.hiem.losses`'. A frozen
         proxy (:meth:`init_from` with ``freeze``) gets no ``"proxy_loss"``: it is not computed.
+
+        :param data: a replay batch (:class:`~hiem_sb3.common.buffers.HIEMReplayBufferSamples`)
         """
         values = self._batch_values(data)
         if self.use_termination and self.beta_next_from == "target":
