@@ -78,7 +78,8 @@ TABLE1 = Input(
 )
 PAPER_BUDGET = Input(
     "table1_paper_budget.json",
-    "hiem-reproduce --budget paper --out runs/paper && cp runs/paper/results.json docs/table1_paper_budget.json",
+    "hiem-reproduce --budget paper --recipe paper --out runs/paper_budget (bash examples/paper_budget.sh runs it), "
+    "then bash examples/paper_budget.sh --publish",
     optional=True,
 )
 
