@@ -176,3 +176,21 @@ def test_sample_ahead_works_in_a_forked_child_after_the_parent_used_it() -> None
         child.kill()
     assert not alive, "sample_ahead hung in a forked child (the parent's thread is not there)"
     assert queue.get(timeout=5) == 3
+
+
+def test_a_buffer_pickled_before_subgoal_channels_loads_and_samples() -> None:
+    import pickle
+
+    ids = tuple(range(1, N_SUBGOALS))
+    buffer = HIEMReplayBuffer(
+        100, object_search_space(), spaces.Discrete(6), n_envs=2, n_subgoals=N_SUBGOALS, subgoal_label_ids=ids
+    )
+    fill(buffer, [3, 5])
+    assert buffer._channels
+    state = dict(buffer.__dict__)
+    del state["_channels"], state["subgoal_labels"]  # what an older save holds
+    old = HIEMReplayBuffer.__new__(HIEMReplayBuffer)
+    old.__setstate__(pickle.loads(pickle.dumps(state)))
+    assert old._channels is False
+    batch = old.sample(8)  # the nets gather the sub-goal channels from the frames themselves
+    assert batch.seg.shape == (8, 4, RES, RES, N_LABELS) and batch.channel.shape[1] == 0

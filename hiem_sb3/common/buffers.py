@@ -186,6 +186,13 @@ class HIEMReplayBuffer(ReplayBuffer):
         self._history = np.zeros((n, history), dtype=np.int32)
         self._episode_start = np.ones(n, dtype=bool)
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # a buffer pickled before the buffer served sub-goal channels: the nets gather them from the frames
+        self.__dict__.update(state)
+        if "_channels" not in state:
+            self.subgoal_labels = np.full(self.n_subgoals, -1, dtype=np.int64)
+            self._channels = False
+
     @staticmethod
     def memory_needed(
         buffer_size: int, n_envs: int, resolution: int, history: int, n_labels: int, n_subgoals: int, n_targets: int = 0
