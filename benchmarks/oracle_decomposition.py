@@ -162,7 +162,12 @@ def model_rows(model: Any, env: gym.Env, episodes: list[Any], epsilon: float, se
 
 
 def stage_model(folder: Path, key: str, seed: int) -> Path | None:
-    """A ``hiem-reproduce`` stage's saved model: its ``model.zip``, else its latest checkpoint's."""
+    """A ``hiem-reproduce`` stage's saved model: its ``model.zip``, else its latest checkpoint's.
+
+    :param folder: the run folder (``--out`` of ``hiem-reproduce``)
+    :param key: the stage's or row's key (``proxy``, ``h-dqn``, ``hiem``, ...)
+    :param seed: the run's seed
+    """
     run = folder / "methods" / key / f"seed{seed}"
     if (run / "model.zip").is_file():
         return run / "model.zip"
@@ -171,7 +176,12 @@ def stage_model(folder: Path, key: str, seed: int) -> Path | None:
 
 
 def mean_row(name: str, runs: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
-    """The mean of a row's runs over seeds, its SR and SPL ranges, printed on one line."""
+    """The mean of a row's runs over seeds, its SR and SPL ranges, printed on one line.
+
+    :param name: the row's name
+    :param runs: the row's results, one per seed
+    :param seconds: the wall time the row took
+    """
     keys = [k for k in runs[0] if k != "n_choices"]
     out: dict[str, Any] = {"row": name, **{k: float(np.mean([r[k] for r in runs])) for k in keys}}
     for key in ("spl", "success_rate"):

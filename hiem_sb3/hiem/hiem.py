@@ -827,7 +827,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
     def _stepper(self, net: th.nn.Module) -> Callable[[], None]:
         """Clip ``net``'s gradient and step its optimiser: the termination layer's gradient on its own
-        under the authors' termination update; by one call on FlatRMSprop's flat buffers where it can."""
+        under the authors' termination update; by one call on FlatRMSprop's flat buffers where it can.
+
+        :param net: one of the policy's networks (high level, Q_l^e or proxy)
+        """
         optimizer = self._optimizer_of(net)
         head: list[th.nn.Parameter] = []
         if net is self.policy.high and self.termination_update == "head":
