@@ -20,6 +20,8 @@ publish() {
     find "$OUT" -name curve.jsonl | sort | while read -r f; do
         name=$(dirname "${f#"$OUT"/}" | tr '/' '_')
         cp "$f" "docs/table1_paper_budget/$name.jsonl"
+        # the run's final result, once it has one
+        [ -f "$(dirname "$f")/result.json" ] && cp "$(dirname "$f")/result.json" "docs/table1_paper_budget/$name.result.json"
     done
     ls docs/table1_paper_budget
 }
