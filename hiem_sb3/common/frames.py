@@ -92,6 +92,27 @@ def _pooled_frame(obs: dict[str, np.ndarray], n_labels: int, resolution: int) ->
     return frame, shares
 
 
+def empty_history(n_envs: int, history: int, resolution: int, n_labels: int) -> tuple[np.ndarray, ...]:
+    """The fields of an empty option state (HIEM's and Option-Critic's, in their order): no option yet (-1),
+    no steps, an all-zero frame history.
+
+    :param n_envs: number of envs
+    :param history: frames in the history
+    :param resolution: side of the downsampled maps
+    :param n_labels: segmentation labels
+    :return: option, option steps, episode steps, segmentation, depth and visible-label histories
+    """
+    t, r = history, resolution
+    return (
+        np.full(n_envs, -1, dtype=np.int64),
+        np.zeros(n_envs, dtype=np.int64),
+        np.zeros(n_envs, dtype=np.int64),
+        np.zeros((n_envs, t, r, r, n_labels), dtype=np.uint8),
+        np.zeros((n_envs, t, r, r), dtype=np.uint8),
+        np.zeros((n_envs, t, n_labels), dtype=bool),
+    )
+
+
 def push_frame(
     state: tuple[np.ndarray, ...], frame: HIEMFrame, visible: np.ndarray, starts: np.ndarray
 ) -> tuple[np.ndarray, ...]:

@@ -22,7 +22,7 @@ import numpy as np
 import torch as th
 
 from hiem_sb3.common.buffers import HIEMFrame, unit_float
-from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.frames import empty_history, push_frame
 from hiem_sb3.common.subgoals import appeared_subgoals, subgoal_shares, subgoal_thresholds, valid_subgoal_mask
 from hiem_sb3.hiem import fused
 from hiem_sb3.hiem.policies import HIEMPolicy, masked_argmax
@@ -210,15 +210,7 @@ def initial_state(n_envs: int, history: int, resolution: int, n_labels: int) -> 
     :param resolution: side of the downsampled maps
     :param n_labels: segmentation labels
     """
-    t, r = history, resolution
-    return HIEMState(
-        subgoal=np.full(n_envs, -1, dtype=np.int64),
-        option_steps=np.zeros(n_envs, dtype=np.int64),
-        episode_steps=np.zeros(n_envs, dtype=np.int64),
-        seg=np.zeros((n_envs, t, r, r, n_labels), dtype=np.uint8),
-        depth=np.zeros((n_envs, t, r, r), dtype=np.uint8),
-        visible=np.zeros((n_envs, t, n_labels), dtype=bool),
-    )
+    return HIEMState(*empty_history(n_envs, history, resolution, n_labels))
 
 
 def push(state: HIEMState, frame: HIEMFrame, visible: np.ndarray, starts: np.ndarray) -> HIEMState:

@@ -14,7 +14,7 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from torch.nn import functional as F
 
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, sample_ahead
-from hiem_sb3.common.frames import push_frame
+from hiem_sb3.common.frames import empty_history, push_frame
 from hiem_sb3.common.networks import check_object_search_space
 from hiem_sb3.common.off_policy import ObjectSearchOffPolicyAlgorithm, base_arguments, check_range
 from hiem_sb3.common.optim import clip_grad_norm_
@@ -256,15 +256,7 @@ class OptionCritic(ObjectSearchOffPolicyAlgorithm):
     # -------------------------------------------------------------- observations
     def initial_state(self, n_envs: int = 1) -> OptionCriticState:
         """An empty state for ``n_envs`` envs (``predict`` makes one when ``state=None``)."""
-        t, r, n_labels = self.history, self.resolution, self.n_labels
-        return OptionCriticState(
-            option=np.full(n_envs, -1, dtype=np.int64),
-            option_steps=np.zeros(n_envs, dtype=np.int64),
-            episode_steps=np.zeros(n_envs, dtype=np.int64),
-            seg=np.zeros((n_envs, t, r, r, n_labels), dtype=np.uint8),
-            depth=np.zeros((n_envs, t, r, r), dtype=np.uint8),
-            visible=np.zeros((n_envs, t, n_labels), dtype=bool),
-        )
+        return OptionCriticState(*empty_history(n_envs, self.history, self.resolution, self.n_labels))
 
     @staticmethod
     def _push(state: OptionCriticState, frame: HIEMFrame, shares: np.ndarray, starts: np.ndarray) -> OptionCriticState:
