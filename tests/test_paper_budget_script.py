@@ -1,4 +1,4 @@
-"""examples/paper_budget.sh --pack / --unpack: a run folder carried to a new machine resumes from its latest checkpoint."""
+"""examples/paper_budget.sh --pack / --unpack: a run folder carried to a new machine resumes from its checkpoint."""
 
 import json
 import subprocess

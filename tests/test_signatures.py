@@ -80,3 +80,18 @@ def test_policies_share_the_base(cls: type, optimizer: type, defaults: dict[str,
     assert targets and not any(p.requires_grad for p in targets)  # target copies get no gradient
     with pytest.raises(NotImplementedError, match=names):
         policy.forward({})
+
+
+@pytest.mark.parametrize("cls", ALGORITHMS, ids=lambda cls: cls.__name__)
+def test_a_policy_saved_alone_loads_back(cls: type, tmp_path: Any) -> None:
+    model = cls("CnnPolicy", _env(), policy_kwargs={"net_arch": 16}, seed=3)
+    policy = model.policy
+    with th.no_grad():  # weights no fresh policy has, so that a load that rebuilt without loading would fail
+        for p in policy.parameters():
+            p.add_(1.0)
+    policy.save(tmp_path / "policy.pt")
+    loaded = type(policy).load(tmp_path / "policy.pt")
+    assert type(loaded) is type(policy) and loaded.net_arch == 16
+    saved, back = policy.state_dict(), loaded.state_dict()
+    assert saved.keys() == back.keys()
+    assert all(th.equal(saved[name], back[name]) for name in saved)

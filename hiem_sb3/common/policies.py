@@ -85,7 +85,11 @@ class ObjectSearchPolicy(BasePolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
+        # what BasePolicy.load passes back to the constructor: these policies never normalise images
+        # (the argument is fixed above), and a loaded policy alone needs no learning rate (as SB3's own)
+        del data["normalize_images"]
         data.update(
+            lr_schedule=self._dummy_schedule,
             net_arch=self.net_arch,
             resolution=self.resolution,
             history=self.history,
