@@ -39,7 +39,10 @@ hours of the authors' budget at that rate (100k proxy + 200k h-DQN + 300k HIEM e
 ``--episode-frames`` frames, 400 by default; the runs' mean episode length is printed beside).
 
 ``update`` part: one gradient step of the HIEM stage on the same batches, by hand and by autograd
-(the two interleaved batch by batch), and the optimiser's clip and step.
+(the two interleaved batch by batch), and the optimiser's clip and step; then the step's matrix
+products alone, back to back: their CPU time, GFLOP/s and the frames/s they bound the learner to
+on this machine (one update per 100 frames at the authors' ratio). The bound depends on the CPU's
+vector units far more than on the code: see benchmarks/README.md.
 
     python benchmarks/train_throughput.py [--part all|env|train|paper|update] [--frames 20000]
 """
@@ -431,8 +434,59 @@ def paper_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
             )
 
 
+def update_products(model: Any, batch: Any) -> tuple[list[tuple[int, int, int]], float]:
+    """The matrix products of one hand-written gradient step: the ``(n, k, m)`` of each
+    :func:`~hiem_sb3.hiem.fused.linear` call, and the multiply-adds of the three label-map
+    reductions (the online and target 1x1 convolutions and the former's gradient).
+
+    :param model: the HIEM stage's model
+    :param batch: one of its replay batches
+    """
+    from hiem_sb3.hiem import fused
+
+    shapes: list[tuple[int, int, int]] = []
+    original = fused.linear
+
+    def counting(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None, relu: bool = False) -> th.Tensor:
+        shapes.append((x.shape[0], x.shape[1], weight.shape[0]))
+        return original(x, weight, bias, relu)
+
+    fused.linear = counting  # type: ignore[assignment]
+    try:
+        model._gradient_steps(iter([batch]))
+    finally:
+        fused.linear = original  # type: ignore[assignment]
+    seg = batch.seg
+    reductions = 3.0 * seg.shape[0] * (seg.shape[1] + 1) * seg[0, 0].numel()
+    return shapes, reductions
+
+
+def products_floor_ms(shapes: list[tuple[int, int, int]], repeats: int) -> float:
+    """CPU ms of the products alone, each shape timed back to back through ``fused.linear`` (its
+    dispatch: oneDNN or ``addmm``), the fastest of ``repeats`` rounds: what a step with no other cost would take.
+
+    :param shapes: ``(n, k, m)`` of each product of one step
+    :param repeats: rounds
+    """
+    from hiem_sb3.hiem import fused
+
+    generator = th.Generator().manual_seed(0)
+    operands = [
+        (th.rand(n, k, generator=generator), th.rand(m, k, generator=generator), th.rand(m)) for n, k, m in shapes
+    ]
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.process_time()
+        for _ in range(10):
+            for x, w, b in operands:
+                fused.linear(x, w, b)
+        best = min(best, (time.process_time() - start) / 10 * 1e3)
+    return best
+
+
 def update_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
-    """One gradient step of the HIEM stage by hand and by autograd on the same batches, interleaved."""
+    """One gradient step of the HIEM stage by hand and by autograd on the same batches, interleaved;
+    then its products alone, which bound the learner's rate on this machine."""
     from hiem_sb3.hiem import fused
 
     env = paper_env("hiem")
@@ -453,10 +507,29 @@ def update_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
             times[by_hand].append(total / len(raws) * 1e3)
     fused.ENABLED = True
     by_hand, before = float(np.median(times[True])), float(np.median(times[False]))
-    results["update"] = {"by_hand_ms": by_hand, "autograd_ms": before, "load": os.getloadavg()}
+    shapes, reductions = update_products(model, model.replay_buffer.samples_from_raw(raws[0]))
+    floor = products_floor_ms(shapes, args.repeats * 4)
+    flops = 2.0 * (sum(n * k * m for n, k, m in shapes) + reductions)
+    # at the authors' ratio one update (a batch of 64 for each learning network) comes every 100 frames
+    frames_per_update = model.batch_size / AUTHORS_REPLAY_RATIO
+    results["update"] = {
+        "by_hand_ms": by_hand,
+        "autograd_ms": before,
+        "products": len(shapes),
+        "mflop": flops / 1e6,
+        "products_ms": floor,
+        "gflops_products": flops / floor / 1e6,
+        "learner_bound_fps": frames_per_update / floor * 1e3,
+        "load": os.getloadavg(),
+    }
     print(
         f"HIEM stage update (gradient step, clip, RMSprop; batch {model.batch_size}): by hand {by_hand:.2f} ms CPU, "
         f"autograd {before:.2f} ms CPU -> x{before / by_hand:.2f}; load {os.getloadavg()[0]:.2f}"
+    )
+    print(
+        f"  its {len(shapes)} products, {flops / 1e6:.0f} MFLOP: {floor:.2f} ms CPU alone ({flops / floor / 1e6:.0f} "
+        f"GFLOP/s), {100 * floor / by_hand:.0f}% of the step; a learner doing nothing else bounds training at "
+        f"{frames_per_update / floor * 1e3:,.0f} frames/s (one update per {frames_per_update:.0f} frames)"
     )
     env.close()
 

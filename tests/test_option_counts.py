@@ -17,7 +17,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from hiem_sb3.common.buffers import HIEMFrame
 from hiem_sb3.common.evaluation import save_episodes
-from hiem_sb3.hiem.acting import END_REASONS, OPTION_KINDS, OptionCounts, option_summary
+from hiem_sb3.hiem.acting import END_REASONS, OPTION_KINDS, OptionCounts, _head_ends_merged, option_summary
 from tests.test_hiem import N_LABELS, SOFA, TV, FakeObjectSearchEnv, small_model
 
 BENCHMARK = Path(__file__).resolve().parent.parent / "benchmarks" / "oracle_decomposition.py"
@@ -25,12 +25,16 @@ R = {name: i for i, name in enumerate(END_REASONS)}
 K = {name: i for i, name in enumerate(OPTION_KINDS)}
 
 
-def forced_situation(model: object, head_bias: float, alpha: float = 0.0) -> tuple[OptionCounts, object]:
+def forced_situation(
+    model: object, head_bias: float, alpha: float = 0.0, favoured: int | None = None
+) -> tuple[OptionCounts, object]:
     """Six envs, each option ending (or not) one way, after one step of the hierarchy:
 
     0 the sofa reached; 1 the sofa in none of the history's frames (lost); 2 the sofa in view at its
     25th step (cap); 3 "random" seeing the TV appear (new sight); 4 the sofa in view, 3 steps (only the
-    termination head can end it); 5 its episode just ended (a new one starts).
+    termination head can end it); 5 its episode just ended (a new one starts). ``favoured``: a
+    sub-goal index that Q_h puts first everywhere, chosen greedily (None: Q_h as initialised, at
+    epsilon 0.1).
     """
     n, hierarchy = 6, model._hierarchy()  # type: ignore[attr-defined]
     sofa, random = model.subgoal_label_ids.index(SOFA), model.random_subgoal  # type: ignore[attr-defined]
@@ -48,10 +52,18 @@ def forced_situation(model: object, head_bias: float, alpha: float = 0.0) -> tup
     )
     counts = OptionCounts(n)
     counts.extrinsic[:] = [3, 1, 0, 0, 3, 7]  # Q_l^e's steps: all, some, none, ("random"), all, all
+    high = model.policy.high  # type: ignore[attr-defined]
     with th.no_grad():
-        model.policy.high.term_head.bias.fill_(head_bias)  # type: ignore[attr-defined]
+        high.term_head.bias.fill_(head_bias)
+        if favoured is not None:
+            high.q_head.weight.zero_()
+            high.q_head.bias.zero_()
+            high.q_head.bias[favoured] = 10.0
     starts = np.array([False] * 5 + [True])
-    _, after, _ = hierarchy.step(frame, shares, state, starts, False, 0.1, alpha, counts=counts)
+    high_epsilon = 0.1 if favoured is None else 0.0
+    _, after, _ = hierarchy.step(
+        frame, shares, state, starts, False, 0.1, alpha, counts=counts, high_epsilon=high_epsilon
+    )
     return counts, after
 
 
@@ -80,6 +92,22 @@ def test_each_end_reason_low_level_and_length_is_counted_where_it_happened() -> 
     assert summary["success_rate"] == pytest.approx(1 / 6) and summary["object_success_rate"] == pytest.approx(1 / 5)
     assert summary["extrinsic_success_rate"] == pytest.approx(1 / 3) and summary["proxy_success_rate"] == 0.0
     assert summary["extrinsic_ends"]["head"] == pytest.approx(1 / 3) and summary["extrinsic_ends"]["cap"] == 0.0
+
+
+@pytest.mark.parametrize("again", [True, False], ids=["same sub-goal", "another"])
+def test_a_head_end_records_whether_the_high_level_chose_the_same_sub_goal_again(again: bool) -> None:
+    model = small_model()
+    sofa = model.subgoal_label_ids.index(SOFA)
+    counts, after = forced_situation(model, head_bias=50.0, favoured=sofa if again else model.random_subgoal)
+    assert after.subgoal[4] == (sofa if again else model.random_subgoal)
+    summary = option_summary(counts.ends)
+    assert summary["ends"]["head"] == pytest.approx(1 / 6)  # a head end either way
+    assert summary["head_same_share"] == (1.0 if again else 0.0)
+    assert summary["extrinsic_ends"]["head"] == pytest.approx(1 / 3)
+    # a checkpoint's counts from before the same-sub-goal row load, as head ends of another sub-goal
+    old = OptionCounts()
+    old.set_state({"ends": _head_ends_merged(counts.ends), "extrinsic": counts.extrinsic})
+    assert option_summary(old.ends)["ends"] == summary["ends"] and option_summary(old.ends)["head_same_share"] == 0.0
 
 
 def test_a_silent_head_leaves_its_option_running_and_the_proxy_steps_are_not_extrinsic() -> None:

@@ -62,6 +62,9 @@ OPTION_KINDS = ("extrinsic", "proxy", "mixed", "random")
 #: option lengths counted one by one (the third axis); longer options share the last count
 MAX_COUNTED_LENGTH = 64
 _REACHED, _LOST, _HEAD, _CAP, _NEW_SIGHT, _EPISODE = range(len(END_REASONS))
+#: the first axis's last row, past END_REASONS: options the head ended after which the high level
+#: chose the same sub-goal again (a "head" end in every summary, and its ``head_same_share``)
+_HEAD_SAME = len(END_REASONS)
 _EXTRINSIC, _PROXY, _MIXED, _RANDOM = range(len(OPTION_KINDS))
 
 
@@ -76,8 +79,9 @@ class OptionCounts:
     """
 
     def __init__(self, n_envs: int = 0) -> None:
-        #: (reasons, kinds, MAX_COUNTED_LENGTH + 1) int64: options that ended
-        self.ends = np.zeros((len(END_REASONS), len(OPTION_KINDS), MAX_COUNTED_LENGTH + 1), dtype=np.int64)
+        #: (reasons + 1, kinds, MAX_COUNTED_LENGTH + 1) int64: options that ended, by
+        #: :data:`END_REASONS` and, last, the head's ends that chose the same sub-goal again
+        self.ends = np.zeros((len(END_REASONS) + 1, len(OPTION_KINDS), MAX_COUNTED_LENGTH + 1), dtype=np.int64)
         #: (n,) int64: steps of each env's running option taken by Q_l^e
         self.extrinsic = np.zeros(n_envs, dtype=np.int64)
         #: (n,) bool or None: envs whose options are counted (None: all), e.g. an evaluation's
@@ -101,7 +105,7 @@ class OptionCounts:
         :param rows: envs whose option ended
         :param subgoal: running sub-goal per env
         :param steps: atomic actions of each env's running option
-        :param reason: index in :data:`END_REASONS`, one or per row
+        :param reason: index in :data:`END_REASONS` (or the head's same-sub-goal row past them), one or per row
         :param random_subgoal: index of the "random" sub-goal
         """
         reasons = np.asarray(reason, dtype=np.int64)
@@ -141,7 +145,10 @@ class OptionCounts:
 
         :param state: from :meth:`state`
         """
-        self.ends = np.array(state["ends"], dtype=np.int64)
+        ends = np.array(state["ends"], dtype=np.int64)
+        if ends.shape[0] == len(END_REASONS):  # a checkpoint from before the head's same-sub-goal row
+            ends = np.concatenate([ends, np.zeros_like(ends[:1])])
+        self.ends = ends
         self.extrinsic = np.array(state["extrinsic"], dtype=np.int64)
         self.active = None
 
@@ -164,7 +171,9 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
     Keys: ``n_options``; ``length_mean``, ``length_median`` (atomic actions), ``length1_share``
     (options of one step); ``ends`` and ``kinds``: the share of each end reason
     (:data:`END_REASONS`) and of each low level (:data:`OPTION_KINDS`); ``head_length1_share``:
-    options the termination head ended after one step; ``success_rate``: options ending with
+    options the termination head ended after one step; ``head_same_share``: of the options the
+    head ended, those after which the high level chose the same sub-goal again (an end that
+    changed nothing but the option's step count); ``success_rate``: options ending with
     their sub-goal reached, of all ("random" ones, never reached, included); ``object_success_rate``:
     of the object options; ``extrinsic_success_rate``, ``proxy_success_rate``: of the object
     options driven by Q_l^e (every step), by the proxy (every step); ``extrinsic_ends``: how
@@ -177,6 +186,8 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
     n = int(ends.sum())
     if not n:
         return {"n_options": 0}
+    same = ends[_HEAD_SAME].sum() if ends.shape[0] > _HEAD_SAME else 0
+    ends = _head_ends_merged(ends)
     by_length = ends.sum(axis=(0, 1))
     lengths = np.arange(len(by_length))
     objects = ends[:, [_EXTRINSIC, _PROXY, _MIXED]]
@@ -188,6 +199,7 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
         "length_median": _median(by_length),
         "length1_share": _share(by_length[1], n),
         "head_length1_share": _share(ends[_HEAD, :, 1].sum(), n),
+        "head_same_share": _share(same, ends[_HEAD].sum()),
         "ends": {name: _share(ends[i].sum(), n) for i, name in enumerate(END_REASONS)},
         "kinds": {name: _share(ends[:, k].sum(), n) for k, name in enumerate(OPTION_KINDS)},
         "success_rate": _share(ends[_REACHED].sum(), n),
@@ -200,6 +212,15 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
             else None
         ),
     }
+
+
+def _head_ends_merged(ends: np.ndarray) -> np.ndarray:
+    """``ends`` with :data:`END_REASONS`'s rows only, the head's same-sub-goal ends added to its own."""
+    if ends.shape[0] == len(END_REASONS):
+        return ends
+    merged = ends[: len(END_REASONS)].copy()
+    merged[_HEAD] += ends[_HEAD_SAME]
+    return merged
 
 
 def initial_state(n_envs: int, history: int, resolution: int, n_labels: int) -> HIEMState:
@@ -443,12 +464,8 @@ class OptionHierarchy:
                 for i in np.flatnonzero(ended):
                     record.option_lengths.append(int(option_steps[i]))
                     record.option_successes.append(bool(reached[i]))
-            if counts is not None and ended.any():
-                reason = np.full(n, _HEAD)  # the first cause that holds names the end
-                for cause, code in ((new_sight, _NEW_SIGHT), (capped, _CAP), (lost, _LOST), (reached, _REACHED)):
-                    reason[cause] = code
-                rows = np.flatnonzero(ended)
-                counts.add(rows, subgoal, option_steps, reason[rows], self.random_subgoal)
+            # the options that end, as they were (counted once the new sub-goals are known)
+            ending = None if counts is None or not ended.any() else (subgoal.copy(), option_steps.copy())
             choose = ~running | ended
             greedy = masked_argmax(q_high, th.as_tensor(valid, device=self.device)).cpu().numpy()
             explore = np.random.rand(n) < (0.0 if deterministic else high_epsilon)
@@ -456,6 +473,8 @@ class OptionHierarchy:
                 subgoal[i] = np.random.choice(np.flatnonzero(valid[i])) if explore[i] else greedy[i]
             option_steps[choose] = 0
             if counts is not None:
+                if ending is not None:
+                    self._count_ends(counts, ended, ending, subgoal, (reached, lost, capped, new_sight))
                 counts.extrinsic[choose] = 0
             if record is not None:
                 np.add.at(record.subgoal_counts, subgoal[choose], 1)
@@ -465,6 +484,30 @@ class OptionHierarchy:
         option_steps += 1
         state.episode_steps[:] += 1
         return actions, state, valid
+
+    def _count_ends(
+        self,
+        counts: OptionCounts,
+        ended: np.ndarray,
+        ending: tuple[np.ndarray, np.ndarray],
+        subgoal: np.ndarray,
+        causes: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    ) -> None:
+        """Count the options that ended by their first cause (the head's where nothing forced them).
+
+        :param counts: where
+        :param ended: ``(n,)`` the envs whose option ended
+        :param ending: their sub-goals and step counts before the choice
+        :param subgoal: the sub-goals chosen after it
+        :param causes: reached, lost, capped and new sight per env
+        """
+        reached, lost, capped, new_sight = causes
+        reason = np.full(len(ended), _HEAD)  # the first cause that holds names the end
+        for cause, code in ((new_sight, _NEW_SIGHT), (capped, _CAP), (lost, _LOST), (reached, _REACHED)):
+            reason[cause] = code
+        reason[(reason == _HEAD) & (subgoal == ending[0])] = _HEAD_SAME
+        rows = np.flatnonzero(ended)
+        counts.add(rows, ending[0], ending[1], reason[rows], self.random_subgoal)
 
     def _reduced_maps(self, before: HIEMState, after: HIEMState, frame: HIEMFrame, starts: np.ndarray) -> th.Tensor:
         """The high level's reduced maps of ``after``'s history ``(n, T r r)`` (kept by :attr:`maps` if set)."""

@@ -143,8 +143,9 @@ def make_table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _options_cells(summary: dict[str, Any] | None) -> str:
-    """Mean length, share of one-step options, share ended by the termination head, by the cap,
-    and Q_l^e's object options reached, of one :func:`~hiem_sb3.hiem.acting.option_summary`."""
+    """Mean length, share of one-step options, share ended by the termination head (and of those,
+    the share after which the same sub-goal was chosen again), by the cap, and Q_l^e's object
+    options reached, of one :func:`~hiem_sb3.hiem.acting.option_summary`."""
     s = summary or {}
     ends = s.get("ends") or {}
     return " | ".join(
@@ -152,6 +153,7 @@ def _options_cells(summary: dict[str, Any] | None) -> str:
             _fmt(s.get("length_mean"), 1),
             _fmt(s.get("length1_share")),
             _fmt(ends.get("head")),
+            _fmt(s.get("head_same_share")),
             _fmt(ends.get("cap")),
             _fmt(s.get("extrinsic_success_rate")),
         )
@@ -164,13 +166,14 @@ def _options_table(rows: Sequence[dict[str, Any]], protocol: str | None) -> list
     with_options = [r for r in rows if "options" in r.get("hierarchy", {})]
     if not with_options or protocol is None:
         return []
-    columns = ("length", "length 1", "head", "cap", "Q_l^e reached")
+    columns = ("length", "length 1", "head", "head: same again", "cap", "Q_l^e reached")
     header = [f"{when}: {column}" for when in ("training", "eval") for column in columns]
     lines = [
         "",
         "HIEM's options over all of training and in the evaluation (authors' protocol): mean length, share of "
-        "one-step options, share ended by the termination head and by the cap (max_option_steps), share of "
-        "Q_l^e's object options reaching their sub-goal:",
+        "one-step options, share ended by the termination head (and of those, the share after which the high "
+        "level chose the same sub-goal again), share ended by the cap (max_option_steps), share of Q_l^e's "
+        "object options reaching their sub-goal:",
         "",
         "| Method | " + " | ".join(header) + " |",
         "| --- |" + " ---: |" * len(header),
