@@ -5,7 +5,9 @@ max over valid sg' of Q_h(s, sg') + xi for the running option sg: it pushes beta
 where f < 0. Since Q_h(s, sg) <= the max, the push down is at most xi (0.005) a state, the push up as large as the
 gap. This script plays a trained HIEM on the fixed episodes (epsilon 0.1, the authors' protocol) and prints, over
 the states where an option runs on: the gap max - Q_h(s, sg) against xi, and beta(s, sg), overall and split by
-whether the running option is still within xi of the best (where the head should let it run) or not.
+whether the running option is still within xi of the best (where the head should let it run) or not; then how the
+play's options ended (``options``: :func:`hiem_sb3.hiem.acting.option_summary`), with ``head_same_share``, the share
+of the head's ends after which the high level chose the same sub-goal again.
 
     python benchmarks/termination_gap.py [--agent hiem-apartment | --model path/to/model.zip] [--episodes 30]
 """
@@ -23,6 +25,7 @@ import torch as th
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_sb3 import HIEM, load_pretrained, make_episodes, pretrained_info
 from hiem_sb3.hiem import fused
+from hiem_sb3.hiem.acting import option_summary
 
 
 def spy_on_high_level(model: HIEM) -> dict[str, th.Tensor]:
@@ -96,7 +99,9 @@ def main() -> None:
         model = HIEM.load(args.model, env=env)
     if not isinstance(model, HIEM):
         raise SystemExit(f"{args.model or args.agent} is a {type(model).__name__}, not a HIEM model")
+    counted = model._eval_options.ends.copy()
     gaps, betas = gaps_and_betas(model, env, args.episodes, args.epsilon)
+    options = option_summary(model._eval_options.ends - counted)
     xi = float(model.termination_margin)
     within = gaps <= xi
     print(
@@ -113,6 +118,7 @@ def main() -> None:
                 "beta_mean_gap_over_xi": float(betas[~within].mean()) if (~within).any() else None,
                 "push_down_per_state": float(np.where(within, xi - gaps, 0.0).mean()),
                 "push_up_per_state": float(np.where(within, 0.0, gaps - xi).mean()),
+                "options": options,
             },
             indent=1,
         )
