@@ -214,6 +214,12 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(
     reproduce.run(["--quick", "--out", str(out), "--methods", "hiem", "--resume"])
     printed = capsys.readouterr().out
     assert f"HIEM, seed 0: resumed at {saved} frames" in printed and "h-DQN, seed 0: result exists" in printed
+    # progress goes on from the checkpoint: its lines a period past it, its training time carried over
+    lines = [
+        (int(d), int(t))
+        for d, t in re.findall(r"^  \[HIEM, seed 0\] (\d+)/\d+ frames, \d+ episodes, (\d+) s", printed, re.M)
+    ]
+    assert lines and all(done >= saved + QUICK.progress_freq for done, _ in lines)
     result = json.loads((folder / "result.json").read_text())
     assert result["timesteps"] >= QUICK.methods["hiem"].timesteps
     assert result["init"]["from"] == "h-dqn"  # the stage record survives the checkpoint

@@ -136,29 +136,31 @@ def evaluate_batch(
 
 
 class ProgressCallback(BaseCallback):
-    """Prints frames, episodes, elapsed time and the latest evaluation SPL every ``freq`` frames.
+    """Prints frames, episodes, training time and the latest evaluation SPL every ``freq`` frames.
+
+    The time is the learning curve's training wall time (evaluations left out), which a resumed run
+    carries on from its checkpoint.
 
     :param name: the method
     :param total: its frame budget
     :param freq: frames between lines
-    :param eval_callback: where the latest evaluation and the episode count are read
+    :param eval_callback: where the latest evaluation, the episode count and the training time are read
+    :param start: the frames trained already (a resumed run's checkpoint): the next line is ``freq`` on
     """
 
-    def __init__(self, name: str, total: int, freq: int, eval_callback: CurveCallback) -> None:
+    def __init__(self, name: str, total: int, freq: int, eval_callback: CurveCallback, start: int = 0) -> None:
         super().__init__()
         self.name, self.total, self.freq, self.eval_callback = name, total, freq, eval_callback
-        self.start = time.perf_counter()
-        self._last = 0
+        self._last = start
 
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last >= self.freq:
             self._last = self.num_timesteps
             spl = self.eval_callback.last_metrics.get("spl")
             shown = "-" if spl is None else f"{spl:.3f}"
-            elapsed = time.perf_counter() - self.start
             print(
                 f"  [{self.name}] {self.num_timesteps}/{self.total} frames, {self.eval_callback.n_episodes} "
-                f"episodes, {elapsed:.0f} s, eval SPL {shown}",
+                f"episodes, {self.eval_callback.train_wall():.0f} s, eval SPL {shown}",
                 flush=True,
             )
         return True
@@ -519,7 +521,7 @@ def run_method(
         target = trained_frames(model, spec.timesteps, start_frames)
         budget = f"{spec.episodes} episodes (at most {target} frames)" if spec.episodes else f"{target} frames"
         print(f"{spec.label}, seed {seed}: training {budget}{_rounded(spec.timesteps, target)}", flush=True)
-        progress = ProgressCallback(f"{spec.label}, seed {seed}", target, settings.progress_freq, eval_cb)
+        progress = ProgressCallback(f"{spec.label}, seed {seed}", target, settings.progress_freq, eval_cb, start_frames)
         callbacks: list[BaseCallback] = [eval_cb, progress]
         if settings.checkpoint_freq > 0:
             callbacks.append(
