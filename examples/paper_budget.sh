@@ -28,7 +28,11 @@ publish() {
     # one JSON line per learning-curve point (SR, SPL, frames, episodes, wall time) of every run so far
     find "$OUT" -name curve.jsonl | sort | while read -r f; do
         name=$(dirname "${f#"$OUT"/}" | tr '/' '_')
-        cp "$f" "$DOCS/table1_paper_budget/$name.jsonl"
+        published="$DOCS/table1_paper_budget/$name.jsonl"
+        # a run started again (a new machine without the packed state) is the same run: keep a longer curve
+        if [ ! -f "$published" ] || [ "$(wc -l < "$f")" -ge "$(wc -l < "$published")" ]; then
+            cp "$f" "$published"
+        fi
         # the run's final result, once it has one
         if [ -f "$(dirname "$f")/result.json" ]; then
             cp "$(dirname "$f")/result.json" "$DOCS/table1_paper_budget/$name.result.json"

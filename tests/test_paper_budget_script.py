@@ -55,6 +55,15 @@ def test_pack_keeps_latest_checkpoint_and_unpack_resumes_from_it(tmp_path: Path)
     assert (docs / "table1_paper_budget" / "methods_proxy_seed0.result.json").read_text() == '{"sr": 0.47}\n'
     assert (docs / "table1_paper_budget" / "methods_h-dqn_seed0.jsonl").is_file()
 
+    # a shorter curve (the same run started again elsewhere) doesn't replace a longer published one
+    published = docs / "table1_paper_budget" / "methods_proxy_seed0.jsonl"
+    published.write_text('{"episodes": 10000, "sr": 0.4}\n{"episodes": 20000, "sr": 0.5}\n')
+    script("--publish", out=out, docs=docs)
+    assert published.read_text().count("\n") == 2
+    (out / "methods" / "proxy" / "seed0" / "curve.jsonl").write_text("a\nb\nc\n")
+    script("--publish", out=out, docs=docs)
+    assert published.read_text() == "a\nb\nc\n"
+
     fresh = tmp_path / "new_machine"
     script("--unpack", out=fresh, docs=docs)
     ckpt = latest_checkpoint(fresh / "methods" / "h-dqn" / "seed0")
