@@ -196,3 +196,47 @@ def test_curve_points_and_the_result_carry_the_option_statistics(tmp_path: Path)
     itself = rows[prefix + "the model itself"]  # with how its options ended, as the curve's points have it
     assert itself["option_length"] >= 1 and 0 <= itself["length1_share"] <= 1 and itself["head_share"] == 0
     assert all(0 <= row["object_reached"] <= 1 for row in rows.values())
+
+
+def test_a_checkpoint_from_before_the_same_sub_goal_row_resumes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("hiem_envs")
+    import pickle
+
+    from hiem_sb3 import reproduce
+    from hiem_sb3.common.checkpoints import ResumableCheckpointCallback, latest_checkpoint
+    from hiem_sb3.common.evaluation import make_episodes
+    from hiem_sb3.reproduce import QUICK
+    from hiem_sb3.reproduce.settings import _rows
+
+    settings = replace(QUICK, eval_freq=0, eval_freq_episodes=2, checkpoint_freq=100, methods=_rows(3600))
+    env = reproduce.make_env(settings, "hiem")
+    episodes = make_episodes(env, 3, settings.episodes_seed)
+    env.close()
+
+    def on_step(self: ResumableCheckpointCallback) -> bool:  # Ctrl-C past a checkpoint that follows a curve point
+        if self.num_timesteps >= 320:
+            raise KeyboardInterrupt
+        return True
+
+    with monkeypatch.context() as m:
+        m.setattr(ResumableCheckpointCallback, "_on_step", on_step)
+        with pytest.raises(KeyboardInterrupt):
+            reproduce.run_method("proxy", settings, tmp_path, episodes)
+    checkpoint = latest_checkpoint(tmp_path / "methods" / "proxy" / "seed0")
+    assert checkpoint is not None
+    with open(checkpoint / "state.pkl", "rb") as f:
+        state = pickle.load(f)
+    options = state["extra"]["options"]
+    assert options["at_last_point"] is not None and len(state["extra"]["curve"]) >= 1
+    # the layout before: one row per end reason
+    options["counts"]["ends"] = _head_ends_merged(options["counts"]["ends"])
+    options["at_last_point"] = _head_ends_merged(options["at_last_point"])
+    with open(checkpoint / "state.pkl", "wb") as f:
+        pickle.dump(state, f)
+
+    result = reproduce.run_method("proxy", settings, tmp_path, episodes, resume=True)
+    later = [p for p in result["curve"] if p["timesteps"] > state["num_timesteps"]]
+    assert later and all(p["options"]["train"]["n_options"] > 0 for p in later)
+    assert result["hierarchy"]["options"]["n_options"] >= sum(p["options"]["train"]["n_options"] for p in later)

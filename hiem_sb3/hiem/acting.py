@@ -145,10 +145,7 @@ class OptionCounts:
 
         :param state: from :meth:`state`
         """
-        ends = np.array(state["ends"], dtype=np.int64)
-        if ends.shape[0] == len(END_REASONS):  # a checkpoint from before the head's same-sub-goal row
-            ends = np.concatenate([ends, np.zeros_like(ends[:1])])
-        self.ends = ends
+        self.ends = upgrade_ends(state["ends"])
         self.extrinsic = np.array(state["extrinsic"], dtype=np.int64)
         self.active = None
 
@@ -212,6 +209,18 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
             else None
         ),
     }
+
+
+def upgrade_ends(ends: np.ndarray) -> np.ndarray:
+    """Counts of :attr:`OptionCounts.ends` in today's layout: a checkpoint's from before the head's
+    same-sub-goal row (one row per :data:`END_REASONS`) gets that row, empty.
+
+    :param ends: ``(reasons [+ 1], kinds, lengths)`` counts
+    """
+    ends = np.array(ends, dtype=np.int64)
+    if ends.shape[0] == len(END_REASONS):
+        ends = np.concatenate([ends, np.zeros_like(ends[:1])])
+    return ends
 
 
 def _head_ends_merged(ends: np.ndarray) -> np.ndarray:
@@ -598,4 +607,5 @@ __all__ = [
     "initial_state",
     "option_summary",
     "push",
+    "upgrade_ends",
 ]

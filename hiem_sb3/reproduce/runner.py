@@ -29,7 +29,7 @@ from hiem_sb3.common.checkpoints import (
 )
 from hiem_sb3.common.evaluation import Episode, evaluate, exploration
 from hiem_sb3.common.metrics import METRIC_KEYS, EpisodeRecord, summarize
-from hiem_sb3.hiem.acting import OptionCounts, option_summary
+from hiem_sb3.hiem.acting import OptionCounts, option_summary, upgrade_ends
 from hiem_sb3.reproduce.building import base_vec_env, build_model, make_env, make_vec
 from hiem_sb3.reproduce.settings import FIGURE_METHODS, PROTOCOLS, MethodSpec, Settings, _clean
 
@@ -265,7 +265,7 @@ class CurveCallback(ObjectSearchEvalCallback):
         if options is not None and counts is not None:
             counts.set_state(options["counts"])
             at_last_point = options["at_last_point"]
-            self._train_options = None if at_last_point is None else np.array(at_last_point, dtype=np.int64)
+            self._train_options = None if at_last_point is None else upgrade_ends(at_last_point)
         self._write_curve_file()
         init: dict[str, Any] | None = state["init"]
         return init
