@@ -183,7 +183,8 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
     n = int(ends.sum())
     if not n:
         return {"n_options": 0}
-    same = ends[_HEAD_SAME].sum() if ends.shape[0] > _HEAD_SAME else 0
+    ends = upgrade_ends(ends)
+    same = ends[_HEAD_SAME].sum()
     ends = _head_ends_merged(ends)
     by_length = ends.sum(axis=(0, 1))
     lengths = np.arange(len(by_length))
@@ -224,9 +225,7 @@ def upgrade_ends(ends: np.ndarray) -> np.ndarray:
 
 
 def _head_ends_merged(ends: np.ndarray) -> np.ndarray:
-    """``ends`` with :data:`END_REASONS`'s rows only, the head's same-sub-goal ends added to its own."""
-    if ends.shape[0] == len(END_REASONS):
-        return ends
+    """``ends`` (today's layout) with :data:`END_REASONS`'s rows only, the head's same-sub-goal ends in its own."""
     merged = ends[: len(END_REASONS)].copy()
     merged[_HEAD] += ends[_HEAD_SAME]
     return merged
