@@ -285,9 +285,9 @@ def paper_model(stage: str, learner: str, env: Any) -> BaseAlgorithm:
     from dataclasses import replace
 
     from hiem_sb3.reproduce.building import build_model
-    from hiem_sb3.reproduce.settings import PAPER
+    from hiem_sb3.reproduce.settings import PAPER, apply_recipe
 
-    settings = replace(PAPER, recipe="paper", concurrent_learner=learner == "concurrent")
+    settings = apply_recipe(replace(PAPER, recipe="paper", concurrent_learner=learner == "concurrent"))
     spec = settings.methods[stage]
     model = build_model(spec, settings, env, seed=0)
     if spec.freeze:
@@ -333,10 +333,14 @@ class PaperRun:
     def __init__(self, stage: str, by_hand: bool, learner: str) -> None:
         from hiem_sb3.hiem import fused
 
-        self.stage, self.by_hand, self.learner = stage, by_hand, learner
+        # "concurrent:acting" / "concurrent:learner": the maps always scaled there (else: as measured)
+        self.learner, _, self.scale_maps = learner.partition(":")
+        if self.learner not in ("serial", "concurrent") or self.scale_maps not in ("", "auto", "acting", "learner"):
+            raise SystemExit(f"unknown learner {learner!r}; valid: serial, concurrent[:auto|:acting|:learner]")
+        self.stage, self.by_hand, self.name = stage, by_hand, learner
         fused.ENABLED = by_hand
         self.env = paper_env(stage)
-        self.model = paper_model(stage, learner, self.env)
+        self.model = paper_model(stage, self.learner, self.env)
         self.period = self.model.n_envs * self.model.train_freq.frequency  # type: ignore[attr-defined]
         # past learning_starts and once round the replay ring (its pages touched, as in a long run)
         ring = 2 * self.model.replay_buffer.buffer_size * self.model.n_envs
@@ -346,9 +350,11 @@ class PaperRun:
         self.frames = self.updates = self.learner_updates = 0
 
     def chunk(self, periods: int) -> None:
+        from hiem_sb3.common import concurrent
         from hiem_sb3.hiem import fused
 
         fused.ENABLED = self.by_hand
+        concurrent.SCALE_MAPS = self.scale_maps or "auto"
         clock = LearnerClock()
         updates = self.model._n_updates
         start_wall, start_cpu = time.perf_counter(), time.process_time()
@@ -368,7 +374,7 @@ class PaperRun:
         row: dict[str, Any] = {
             "stage": self.stage,
             "path": "by hand" if self.by_hand else "before",
-            "learner": self.learner,
+            "learner": self.name,
             "frames_per_s": fps,
             "acting_ms_per_step": acting_ms,
         }
@@ -565,7 +571,12 @@ def main() -> None:
         default=["hiem"],
         help="paper part: stages, of " + ",".join(PAPER_STAGES),
     )
-    parser.add_argument("--learners", type=lambda v: v.split(","), default=["serial", "concurrent"])
+    parser.add_argument(
+        "--learners",
+        type=lambda v: v.split(","),
+        default=["serial", "concurrent"],
+        help="paper part: serial, concurrent (maps scaled where measured best), concurrent:acting, concurrent:learner",
+    )
     parser.add_argument("--before", action="store_true", help="paper part: also the code before issue 22's")
     parser.add_argument("--chunks", type=int, default=6, help="paper part: timed chunks per model")
     parser.add_argument("--periods", type=int, default=12, help="paper part: update periods per chunk")

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
@@ -319,7 +320,19 @@ class LaggedHIEM(HIEM):
             self._learning = None
 
 
-def test_the_concurrent_learner_is_the_serial_loop_acting_one_period_behind_bit_for_bit() -> None:
+@pytest.mark.parametrize("scale_maps", ["learner", "acting", "auto"])
+def test_the_concurrent_learner_is_the_serial_loop_acting_one_period_behind_bit_for_bit(
+    scale_maps: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # wherever the batches' maps are scaled to [0, 1] (the acting process or the learner), the same bits
+    monkeypatch.setattr(concurrent, "SCALE_MAPS", scale_maps)
+    scaled: list[bool] = []
+    write = concurrent._Slot.write
+    monkeypatch.setattr(
+        concurrent._Slot,
+        "write",
+        lambda self, k, raw, scale=False: (scaled.append(scale), write(self, k, raw, scale))[1],
+    )
     small = {"learning_starts": 50, "train_freq": 4, "batch_size": 16, "target_update_interval": 100, "seed": 0}
     env = make_vec_env(FakeObjectSearchEnv, n_envs=2, seed=0)
     lagged = LaggedHIEM("CnnPolicy", env, policy_kwargs={"net_arch": 32}, **small).learn(600)  # small_model's settings
@@ -327,3 +340,36 @@ def test_the_concurrent_learner_is_the_serial_loop_acting_one_period_behind_bit_
     assert lagged._n_updates == parallel._n_updates > 20
     for a, b in zip(parameters(lagged), parameters(parallel), strict=True):
         assert th.equal(a, b)
+    if scale_maps != "auto":
+        assert set(scaled) == {scale_maps == "acting"}
+
+
+def test_a_slot_scaled_by_the_acting_process_gives_the_learners_batch_bit_for_bit() -> None:
+    model = vec_model(learning_starts=50)
+    model.learn(120)
+    buffer = model.replay_buffer
+    raw = buffer.raw_sample(8)
+    assert any(raw[name].dtype == np.uint8 for name in concurrent.MAPS if name in raw)
+    slot = concurrent._Slot(buffer.raw_layout(8), 2)
+    slot.write(0, raw)
+    slot.write(1, raw, scale=True)
+    plain, scaled = buffer.samples_from_raw(slot.read(0)), buffer.samples_from_raw(slot.read(1, scaled=True))
+    assert all(slot.read(1, scaled=True)[name].dtype == np.float32 for name in slot.scaled)
+    for field, a, b in zip(plain._fields, plain, scaled, strict=True):
+        assert a.dtype == b.dtype and th.equal(a, b), field
+
+
+def test_the_acting_process_scales_the_maps_where_that_shortens_the_period() -> None:
+    # the learner is the slower process (10 s against 7): scaling (1 s either side) belongs to the acting one
+    assert concurrent.scale_in_acting(acting_s=7.0, learner_s=10.0, acting_cost_s=1.0, learner_cost_s=1.0)
+    # the acting process is the slower one: the learner keeps it
+    assert not concurrent.scale_in_acting(acting_s=10.0, learner_s=7.0, acting_cost_s=1.0, learner_cost_s=1.0)
+    # the learner is slower, but scaling costs the acting process 4x as much: moving it makes the period longer
+    assert not concurrent.scale_in_acting(acting_s=9.5, learner_s=10.0, acting_cost_s=2.0, learner_cost_s=0.5)
+    timing = concurrent._Timing()
+    assert not timing.scale_here(), "nothing measured: the learner scales, as before"
+    timing.acting_done(now=0.0, scale_s=0.0, cost=False)
+    timing.learner_done(busy_s=11.0, scale_s=1.0, scaled_by_learner=True)
+    timing.waited_s = 3.0
+    timing.acting_done(now=10.0, scale_s=0.0, cost=False)  # busy 10 - 3 = 7 s
+    assert timing.acting_s == 7.0 and timing.learner_s == 10.0 and timing.scale_here()

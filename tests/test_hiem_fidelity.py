@@ -60,6 +60,58 @@ def test_option_ends_on_invalidity_not_on_leaving_the_frame() -> None:
     np.testing.assert_array_equal(lost, [True, True, True])
 
 
+def test_option_end_never_ends_an_option_only_when_reached_or_capped() -> None:
+    # the authors' h-DQN and HIEM-term code: a sub-goal out of sight does not end its option
+    model = small_model(variant="h-dqn", option_end="never")
+    k_tv = model.subgoal_label_ids.index(TV)
+    shares = np.zeros((3, model.n_labels), dtype=np.float32)  # the TV is in no frame at all
+    shares[2, TV] = 1.0  # but env 2 fills its view with it
+    visible = np.zeros((3, 4, model.n_labels), dtype=bool)
+    visible[2, :, TV] = True
+    subgoal = np.full(3, k_tv)
+    steps = np.array([1, model.max_option_steps, 1])
+    reached, lost, forced = model._forced_end(shares, subgoal, steps, visible)
+    np.testing.assert_array_equal(lost, [False, False, False])
+    np.testing.assert_array_equal(reached, [False, False, True])
+    np.testing.assert_array_equal(forced, [False, True, True])  # env 1 capped, env 2 reached
+
+
+@pytest.mark.parametrize("fixed", [0.0, 1.0])
+def test_without_a_head_the_targets_take_the_fixed_termination(fixed: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 0: the paper's term = 0 (U bootstraps the running option); 1: the authors' h-DQN code (U = V'(s'))
+    model = small_model(variant="h-dqn", fixed_termination=fixed)
+    data = _batch(model)
+    with th.no_grad():  # the target head says 0.5 everywhere: it must not be read
+        model.policy.high_target.term_head.weight.zero_()
+        model.policy.high_target.term_head.bias.zero_()
+    seen: list[tuple[th.Tensor, th.Tensor]] = []
+    original = losses_module.high_level_target
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        out = original(*args, **kwargs)
+        seen.append((args[2], out[0]))
+        return out
+
+    monkeypatch.setattr(losses_module, "high_level_target", spy)
+    model.compute_losses(data)
+    beta, target_r = seen[-1]
+    assert th.equal(beta, th.full_like(beta, fixed))
+    with th.no_grad():
+        q_t, _ = model.policy.high_target(data.next_seg, data.next_depth, data.target)
+        q_o, _ = model.policy.high(data.next_seg, data.next_depth, data.target)
+    rows = th.arange(len(data.subgoals))
+    best = q_o.masked_fill(~data.next_valid, -th.inf).argmax(1)
+    running = q_t[rows, data.subgoals]
+    if fixed == 1.0:  # every row: r + gamma (1 - done) Q'(s', the best valid sub-goal)
+        u = q_t[rows, best]
+    else:  # the running option's value, but where its option ended anyway or its sub-goal is gone
+        ended = (data.forced_ends > 0.5) | ~data.next_valid[rows, data.subgoals]
+        u = th.where(ended, q_t[rows, best], running)
+        assert (~ended).any() and not th.allclose(running, q_t[rows, best])
+    expected = data.extrinsic_rewards + model.gamma * (1 - data.dones) * u
+    assert th.allclose(target_r, expected, atol=1e-6)
+
+
 def _tv_rows(buffer: Any, model: Any) -> tuple[np.ndarray, np.ndarray]:
     n = buffer.buffer_size if buffer.full else buffer.pos
     k_tv = model.subgoal_label_ids.index(TV)
@@ -239,7 +291,7 @@ def test_reached_subgoals_are_not_valid_when_excluded(exclude: bool) -> None:
 
 def test_bad_fidelity_arguments() -> None:
     for kwargs in (
-        {"option_end": "never"},
+        {"option_end": "sometimes"},
         {"proxy_terminal": "lost"},
         {"termination_update": "all"},
         {"beta_next_from": "average"},
@@ -250,3 +302,5 @@ def test_bad_fidelity_arguments() -> None:
         small_model(high_exploration_rate=1.5)
     with pytest.raises(ValueError, match="alpha_decay_episodes"):
         small_model(alpha_decay_episodes=-1)
+    with pytest.raises(ValueError, match="fixed_termination"):
+        small_model(fixed_termination=2.0)

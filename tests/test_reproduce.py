@@ -313,10 +313,17 @@ def test_the_paper_budget_carries_the_authors_settings() -> None:
     assert (p.alpha_warmup_episodes, p.decay_episodes, p.eval_epsilon, p.n_eval_episodes) == (100, 10_000, 0.1, 100)
     # the curve: SR and SPL on the 100 fixed episodes every 10,000 episodes (not frames)
     assert (p.eval_freq, p.eval_freq_episodes, p.n_curve_episodes) == (0, 10_000, 100)
-    settings = replace(p, recipe="paper", scene="studio")  # the studio builds faster; the rest is the paper's
+    # the studio builds faster; the rest is the paper's (the command line applies the recipe's rows so too)
+    settings = reproduce.apply_recipe(replace(p, recipe="paper", scene="studio"))
+    assert reproduce.apply_recipe(settings) == settings
     venv = reproduce.make_vec(settings, p.methods["hiem"], p.n_envs, seed=0)
     for key in ("proxy", "h-dqn", "hiem-proxy", "hiem-low", "hiem-term", "hiem"):
-        m = reproduce.build_model(p.methods[key], settings, venv)
+        m = reproduce.build_model(settings.methods[key], settings, venv)
+        # the authors' h-DQN and HIEM-term code: beta' = 1 in every target, options end reached or capped;
+        # their h-DQN keeps the pretrained proxy frozen, as every HIEM row does
+        authors_no_head = key in ("h-dqn", "hiem-term")
+        assert (m.fixed_termination, m.option_end) == ((1.0, "never") if authors_no_head else (0.0, "invalid")), key
+        assert settings.methods[key].freeze == (() if key == "proxy" else ("proxy",)), key
         assert replay_ratio(m.batch_size, m.gradient_steps, m.train_freq.frequency, m.n_envs) == 0.64, key
         assert (m.buffer_size, m.batch_size, m.learning_rate, m.target_update_interval) == (10_000, 64, 1e-4, 100_000)
         assert (m.gamma, m.max_grad_norm, m.max_option_steps, m.tau) == (0.99, 40.0, 25, 1.0), key
@@ -477,6 +484,10 @@ def test_the_recipe_picks_the_dqn_rows_algorithm_and_is_part_of_the_settings(tmp
     # recipes existed were the paper's
     paper = _clean(asdict(replace(QUICK, recipe="paper")))
     efficient = _clean(asdict(QUICK))
+    # only the paper's recipe changes rows (the authors' h-DQN code), and the command line applies it
+    assert reproduce.apply_recipe(QUICK) == QUICK
+    args = reproduce.parse_args(["--quick", "--recipe", "paper"])
+    assert reproduce.choose_settings(args).methods["h-dqn"].kwargs["fixed_termination"] == 1.0
     assert reproduce.settings_conflicts(paper, efficient, tmp_path) == ["recipe"]
     older = {k: v for k, v in paper.items() if k != "recipe"}
     assert reproduce.settings_conflicts(older, paper, tmp_path) == []

@@ -128,8 +128,8 @@ class Reference:
         f_n, q_next, beta_next = ref_high(h, d.next_seg, d.next_depth, d.target, n_labels)
         with th.no_grad():
             _, q_next_target, beta_next_target = ref_high(ht, d.next_seg, d.next_depth, d.target, n_labels)
-        if not m.use_termination:
-            beta_next = beta_u = th.zeros_like(q_next)
+        if not m.use_termination:  # beta' fixed: 0 (the paper's), 1 (the authors' h-DQN code)
+            beta_next, beta_u = th.zeros_like(q_next), th.full_like(q_next, m.fixed_termination)
         else:
             beta_u = beta_next_target if m.beta_next_from == "target" else beta_next.detach()
         with th.no_grad():
@@ -366,6 +366,7 @@ CASES: dict[str, dict[str, Any]] = {
         "hindsight_fraction": 0.5,
     },
     "h-dqn": {"variant": "h-dqn"},
+    "h-dqn, the authors' code": {"variant": "h-dqn", "fixed_termination": 1.0, "option_end": "never"},
     "hiem-proxy": {"variant": "hiem-proxy"},
     "hiem-term": {"variant": "hiem-term"},
 }

@@ -34,8 +34,17 @@ def unit_float(array: np.ndarray, device: th.device | str) -> th.Tensor:
     :param device: torch device of the result
     """
     if th.device(device).type == "cpu":
-        return th.from_numpy(np.divide(array, np.float32(255.0), dtype=np.float32))
+        return th.from_numpy(scale_maps(array))
     return th.as_tensor(array, device=device).float().div_(255.0)
+
+
+def scale_maps(array: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """uint8 maps as float32 in [0, 1], :func:`unit_float`'s bits on the CPU, into ``out`` if given.
+
+    :param array: uint8 maps
+    :param out: a float32 array of the same shape to write into (None: a new one)
+    """
+    return np.divide(array, np.float32(255.0), dtype=np.float32, out=out)
 
 
 def per_env_capacity(buffer_size: int, n_envs: int) -> int:
@@ -392,8 +401,8 @@ class HIEMReplayBuffer(ReplayBuffer):
     def samples_from_raw(self, raw: dict[str, np.ndarray]) -> HIEMReplayBufferSamples:
         """The tensor half of :meth:`sample`: a :class:`HIEMReplayBufferSamples` of :meth:`raw_sample`'s arrays.
 
-        :param raw: arrays named as :meth:`raw_layout` says (``seg`` and ``depth`` may be float32 in
-            [0, 1] already, as :func:`unit_float` makes them)
+        :param raw: arrays named as :meth:`raw_layout` says (``seg``, ``depth`` and ``channel`` may be
+            float32 in [0, 1] already, as :func:`unit_float` makes them)
         """
         seg_both, depth_both = (
             th.from_numpy(raw[name]).to(self.device)  # scaled already (the concurrent learner's slots)
@@ -428,9 +437,11 @@ class HIEMReplayBuffer(ReplayBuffer):
             next_valid=th.as_tensor(raw["next_valid"], device=self.device),
             returns=f32(raw["returns"]),
             channel=(
-                unit_float(raw["channel"], self.device)
-                if "channel" in raw
-                else th.zeros((len(raw["subgoals"]), 0), device=self.device)
+                th.zeros((len(raw["subgoals"]), 0), device=self.device)
+                if "channel" not in raw
+                else th.from_numpy(raw["channel"]).to(self.device)
+                if raw["channel"].dtype == np.float32
+                else unit_float(raw["channel"], self.device)
             ),
         )
 

@@ -15,9 +15,12 @@ At the end of each update period the acting process
 
 So a run is the serial run with the acting policy one update period (``train_freq`` steps of
 every env) behind: the same sampling, the same updates, acted on one period later. Runs stay
-reproducible (nothing depends on timing). The learner wraps the batches as tensors (scaling their
-uint8 maps to [0, 1] just before each gradient step) and does the gradient steps; it never reads
-the replay buffer. Acting one
+reproducible (nothing depends on timing). The learner wraps the batches as tensors and does the
+gradient steps; it never reads the replay buffer. The batches' uint8 maps are scaled to [0, 1]
+(:func:`~hiem_sb3.common.buffers.scale_maps`, the same bits in either process) by whichever process
+has time to spare: the acting process measures both processes' busy time each period and scales the
+next period's maps itself where that shortens the period (:func:`scale_in_acting`; on a CPU whose
+learner is the slower process, about 7% of its time), else leaves them to the learner. Acting one
 period behind is not free everywhere: with ``train_freq=1`` on 8 studio envs it cost about 0.1 of
 success rate over 3 seeds, while at the authors' cadence on the apartment no cost showed (docs/algorithms.md).
 
@@ -25,8 +28,9 @@ The acting process's optimisers and target networks are brought up to date when 
 (or is interrupted) and before every ``save`` (``get_parameters``). The learner needs ``fork``
 (Linux, macOS), the CPU, and one torch thread per process (the default of this package). The two
 batch slots take ``2 x gradient_steps x batch_size`` transitions of uint8 maps (43 MB at
-``train_freq=25, gradient_steps=16, batch_size=64`` with 41 labels at 10 x 10), checked against
-the memory available before the fork.
+``train_freq=25, gradient_steps=16, batch_size=64`` with 41 labels at 10 x 10) and room for them as
+float32 (4x that; only the pages written take memory), checked against the memory available before
+the fork.
 
 The learner ends with the acting process, however that ends (a ``SIGKILL`` runs no clean-up):
 it waits on a pipe whose other end only the acting process holds (so the acting process's death
@@ -43,6 +47,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import time
 import traceback
 from collections.abc import Iterator
 from multiprocessing.connection import Connection
@@ -53,6 +58,7 @@ import torch as th
 from torch import nn
 
 from hiem_envs.memory import check_memory
+from hiem_sb3.common.buffers import scale_maps
 
 #: batch slots in shared memory: the acting process fills one while the learner reads the other
 N_SLOTS = 2
@@ -60,6 +66,11 @@ N_SLOTS = 2
 PARENT_POLL_S = 0.5
 #: prctl's option "signal me when my parent dies" (linux/prctl.h)
 PR_SET_PDEATHSIG = 1
+#: the raw batch's uint8 maps, which either process may scale to [0, 1]
+MAPS = ("seg", "depth", "channel")
+#: where the maps are scaled: "auto" (the process with time to spare, measured each period),
+#: "acting" or "learner" (always there; for tests and measurements)
+SCALE_MAPS = "auto"
 
 
 class LearnerHost(Protocol):
@@ -121,26 +132,88 @@ def _shared_array(shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray:
 class _Slot:
     """Room for ``n_batches`` raw batches (:meth:`HIEMReplayBuffer.raw_sample`) in shared memory.
 
-    The maps stay uint8 here: the learner scales each batch to [0, 1] just before its gradient step,
-    so the floats are still in the cache when the step reads them, and the slot is a quarter of the
-    size (the acting process, which the learner waits for as often as the reverse, writes 4x fewer bytes).
+    The maps have room twice: as uint8, for the learner to scale to [0, 1] just before each
+    gradient step, and as float32, for batches that the acting process scaled already. Only the
+    pages written take memory, so a slot used one way only holds that way's bytes.
     """
 
     def __init__(self, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> None:
         self.n_batches = n_batches
         self.arrays = {name: _shared_array((n_batches, *shape), dtype) for name, (shape, dtype) in layout.items()}
+        self.scaled = {
+            name: _shared_array((n_batches, *shape), np.dtype(np.float32))
+            for name, (shape, dtype) in layout.items()
+            if name in MAPS and np.dtype(dtype) == np.uint8
+        }
 
     @classmethod
     def nbytes(cls, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> int:
-        """Bytes of a slot of ``n_batches`` batches of this layout."""
-        return sum(n_batches * int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in layout.values())
+        """Bytes of a slot of ``n_batches`` batches of this layout, scaled maps included."""
+        scaled = sum(4 * int(np.prod(shape)) for name, (shape, dtype) in layout.items() if name in MAPS)
+        plain = sum(int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in layout.values())
+        return n_batches * (plain + scaled)
 
-    def write(self, k: int, raw: dict[str, np.ndarray]) -> None:
+    def write(self, k: int, raw: dict[str, np.ndarray], scale: bool = False) -> None:
+        """Batch ``k`` of a request; with ``scale``, its maps scaled to [0, 1] here (:func:`scale_maps`)."""
         for name, value in raw.items():
-            self.arrays[name][k] = value
+            if scale and name in self.scaled:
+                scale_maps(value, out=self.scaled[name][k])
+            else:
+                self.arrays[name][k] = value
 
-    def read(self, k: int) -> dict[str, np.ndarray]:
-        return {name: array[k] for name, array in self.arrays.items()}
+    def read(self, k: int, scaled: bool = False) -> dict[str, np.ndarray]:
+        """Batch ``k``; ``scaled``: as :meth:`write` with ``scale`` left it."""
+        return {
+            name: (self.scaled[name] if scaled and name in self.scaled else array)[k]
+            for name, array in self.arrays.items()
+        }
+
+
+def scale_in_acting(acting_s: float, learner_s: float, acting_cost_s: float, learner_cost_s: float) -> bool:
+    """Whether the acting process should scale a period's maps: the period (the slower of the two
+    processes) is shorter so.
+
+    :param acting_s: the acting process's busy seconds in a period, without scaling maps
+    :param learner_s: the learner's busy seconds in a request, without scaling maps
+    :param acting_cost_s: what scaling a request's maps costs the acting process
+    :param learner_cost_s: what it costs the learner
+    """
+    return max(acting_s + acting_cost_s, learner_s) < max(acting_s, learner_s + learner_cost_s)
+
+
+class _Timing:
+    """Both processes' busy seconds of the last period, each without scaling maps, and what scaling
+    a request's maps cost each of them when it last did (for :func:`scale_in_acting`)."""
+
+    def __init__(self) -> None:
+        self.acting_s: float | None = None
+        self.learner_s: float | None = None
+        self.acting_cost_s: float | None = None
+        self.learner_cost_s: float | None = None
+        self.period_start: float | None = None  # when the acting process sent its last request
+        self.waited_s = 0.0  # how long it has waited for the learner since
+
+    def scale_here(self) -> bool:
+        if SCALE_MAPS != "auto":
+            return SCALE_MAPS == "acting"
+        if self.acting_s is None or self.learner_s is None or self.learner_cost_s is None:
+            return False  # nothing measured yet: as before, the learner scales
+        acting_cost = self.learner_cost_s if self.acting_cost_s is None else self.acting_cost_s
+        return scale_in_acting(self.acting_s, self.learner_s, acting_cost, self.learner_cost_s)
+
+    def learner_done(self, busy_s: float, scale_s: float, scaled_by_learner: bool) -> None:
+        self.learner_s = busy_s - scale_s
+        if scaled_by_learner:
+            self.learner_cost_s = scale_s
+
+    def acting_done(self, now: float, scale_s: float, cost: bool) -> None:
+        """A period of the acting process ends: its request is sent at ``now``, after ``scale_s``
+        seconds of scaling maps, which are what scaling costs it where ``cost``."""
+        if self.period_start is not None:
+            self.acting_s = now - self.period_start - self.waited_s - scale_s
+        if cost:
+            self.acting_cost_s = scale_s
+        self.period_start, self.waited_s = now, 0.0
 
 
 def _full_state(model: LearnerHost) -> dict[str, Any]:
@@ -150,10 +223,16 @@ def _full_state(model: LearnerHost) -> dict[str, Any]:
     }
 
 
-def _batches(model: Any, slot: _Slot, raw: list[dict[str, np.ndarray]] | None, n: int) -> Iterator[Any]:
+def _batches(
+    model: Any, slot: _Slot, raw: list[dict[str, np.ndarray]] | None, n: int, scaled: bool, spent: list[float]
+) -> Iterator[Any]:
+    """A request's batches as tensors; the seconds their wrapping (and scaling) took are added to ``spent[0]``."""
     buffer = model.replay_buffer
     for k in range(n):
-        yield buffer.samples_from_raw(raw[k] if raw is not None else slot.read(k))
+        start = time.perf_counter()
+        batch = buffer.samples_from_raw(raw[k] if raw is not None else slot.read(k, scaled))
+        spent[0] += time.perf_counter() - start
+        yield batch
 
 
 def _die_with_parent(parent: int) -> None:
@@ -197,7 +276,8 @@ def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot], 
         while (message := _next_message(conn, parent)) is not None:
             kind = message[0]
             if kind == "train":
-                _, slot, raw, n_batches, settings, lr, target_updates = message
+                _, slot, raw, n_batches, settings, lr, target_updates, scaled = message
+                start, spent = time.perf_counter(), [0.0]
                 for name, value in settings.items():
                     setattr(model, name, value)
                 for optimizer in model.policy.optimizers():
@@ -205,9 +285,9 @@ def _serve(model: Any, conn: Connection, shared: th.Tensor, slots: list[_Slot], 
                         group["lr"] = lr
                 for _ in range(target_updates):
                     model._update_targets()
-                logs = model._gradient_steps(_batches(model, slots[slot], raw, n_batches))
+                logs = model._gradient_steps(_batches(model, slots[slot], raw, n_batches, scaled, spent))
                 _write_weights(modules, shared)
-                conn.send(("done", logs))
+                conn.send(("done", (logs, time.perf_counter() - start, spent[0], not scaled)))
             elif kind == "state":
                 conn.send(("state", _full_state(model)))
             else:  # "stop"
@@ -260,6 +340,8 @@ class ConcurrentLearner:
         self.batch_size = batch_size
         self._slots = [_Slot(layout, max(gradient_steps, 1)) for _ in range(N_SLOTS)]
         self._next_slot = 0
+        self._timing = _Timing()
+        self._scaled_slots: set[int] = set()  # slots whose float pages the acting process has touched
         self._conn, child_conn = context.Pipe()
         self._pending = False
         self._broken = False  # the learner failed or vanished: nothing more to ask of it
@@ -293,7 +375,10 @@ class ConcurrentLearner:
         """
         if not self._pending:
             return None
-        logs = self._receive("done")
+        start = time.perf_counter()
+        logs, busy_s, scale_s, scaled_by_learner = self._receive("done")
+        self._timing.waited_s += time.perf_counter() - start
+        self._timing.learner_done(busy_s, scale_s, scaled_by_learner)
         self._pending = False
         _read_weights(self._modules, self._shared)
         return logs
@@ -320,14 +405,22 @@ class ConcurrentLearner:
         slot, fits = self._next_slot, gradient_steps <= self._slots[0].n_batches and batch_size == self.batch_size
         # the slot's last reader (the request before the one in flight) was collected already
         raw: list[dict[str, np.ndarray]] | None = None if fits else []
+        scale = fits and self._timing.scale_here()
+        scale_s = 0.0
         for k in range(gradient_steps):
             batch = model.replay_buffer.raw_sample(batch_size)
             if raw is None:
-                self._slots[slot].write(k, batch)
+                start = time.perf_counter()
+                self._slots[slot].write(k, batch, scale)
+                scale_s += time.perf_counter() - start if scale else 0.0
             else:
                 raw.append(batch)
         logs = self.collect(model)
-        self._conn.send(("train", slot, raw, gradient_steps, settings, lr, target_updates))
+        # a slot's first scaling also faults in its float pages: not what scaling costs from then on
+        self._timing.acting_done(time.perf_counter(), scale_s, scale and slot in self._scaled_slots)
+        if scale:
+            self._scaled_slots.add(slot)
+        self._conn.send(("train", slot, raw, gradient_steps, settings, lr, target_updates, scale))
         self._pending = True
         self._next_slot = (slot + 1) % N_SLOTS
         return logs

@@ -321,8 +321,8 @@ class OptionHierarchy:
     :param random_subgoal: index of the backup "random" sub-goal
     :param intrinsic_threshold: share of the image at which a sub-goal is reached, one or per label
     :param n_labels: segmentation labels
-    :param option_end: "invalid" (a sub-goal in none of the history's frames is lost) or "lost"
-        (not in the current frame)
+    :param option_end: "invalid" (a sub-goal in none of the history's frames is lost), "lost"
+        (not in the current frame) or "never" (never lost: options end reached or capped)
     :param random_option_end: "new_sight" (the "random" option also ends when a sub-goal comes
         into view) or "steps"
     :param max_option_steps: atomic actions after which an option ends
@@ -397,6 +397,8 @@ class OptionHierarchy:
             labels = ids[np.clip(subgoal, 0, len(ids) - 1)]
             seen = np.asarray(np.asarray(visible, dtype=bool).any(axis=1))[np.arange(len(subgoal)), labels]
             lost = is_object & ~seen
+        elif self.option_end == "never":
+            lost = np.zeros_like(reached)
         else:
             lost = is_object & (share <= 0.0)
         capped = (subgoal >= 0) & (option_steps >= self.max_option_steps)

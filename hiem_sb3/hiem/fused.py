@@ -347,8 +347,8 @@ def _gradient_step(m: Any, data: Any, learns: Learning) -> tuple[dict[str, th.Te
     if m.use_termination:
         beta_next = th.sigmoid(beta_logits[batch:])
         beta_u = th.sigmoid(heads_t[:, n_subgoals:]) if m.beta_next_from == "target" else beta_next
-    else:
-        beta_next = beta_u = th.zeros_like(q_next)
+    else:  # no head: beta' fixed (0 by default, the paper's term = 0)
+        beta_next, beta_u = th.zeros_like(q_next), th.full_like(q_next, m.fixed_termination)
     switch_cost = m.deliberation_cost if m.use_termination else 0.0
     target_r = batch_target(data, q_next_target, q_next, beta_u, m.gamma, switch_cost, m.return_lower_bound)
     residual = q[rows, sg] - target_r

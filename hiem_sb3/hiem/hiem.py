@@ -40,8 +40,9 @@ from hiem_sb3.hiem.losses import (
 from hiem_sb3.hiem.policies import HIEMPolicy, check_object_search_space
 
 TERMINATION_VALUES = ("greedy", "behaviour")
-#: option_end choices: not valid in the last 4 frames (the authors'), not in the current frame (ours before)
-OPTION_ENDS = ("invalid", "lost")
+#: option_end choices: not valid in the last 4 frames (the authors' HIEM), not in the current frame (ours
+#: before), never (only reached or capped: the authors' h-DQN and HIEM-term code)
+OPTION_ENDS = ("invalid", "lost", "never")
 #: proxy_terminal choices: reached only (the authors'), reached or lost (ours before)
 PROXY_TERMINALS = ("reached", "reached_or_lost")
 #: termination_update choices: the head only, loss at s (the authors'), the whole net at s' (ours before)
@@ -101,7 +102,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
 
     - *When an option ends on its own* (``option_end``). Paper: when the sub-goal is reached or
       "no longer valid". Authors: valid = visible in any of the last 4 frames. Default
-      ``"invalid"`` (theirs); ``"lost"``: as soon as it leaves the current frame (ours before).
+      ``"invalid"`` (theirs); ``"lost"``: as soon as it leaves the current frame (ours before);
+      ``"never"``: only reached or after ``max_option_steps``, as their h-DQN and HIEM-term code
+      has it (a sub-goal out of sight does not end the option there).
       The "random" option (``random_option_end``). Authors: ``max_option_steps`` random actions.
       Default ``"new_sight"``: it also ends as soon as a sub-goal comes into view (issue 18, the
       oracle ceiling in docs/reproducing.md, "Where the hierarchy fails"); ``"steps"``: theirs.
@@ -120,6 +123,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
       ``"head"``; ``"trunk"``: equation 5 at s' through the whole high-level net (ours before).
     - *beta' in U* (``beta_next_from``). Paper: not stated. Authors: the target network's.
       Default ``"target"``; ``"online"`` (ours before).
+    - *beta' without a termination head* (``fixed_termination``, the variants "h-dqn" and
+      "hiem-term"). Paper: term = 0, the option's own value Q'_h(s', sg) is bootstrapped. Authors'
+      h-DQN and HIEM-term code: beta' = 1 in every target (their ``next_terminations = 1``), so U is
+      the best valid sub-goal's value at s' at every step. Default 0 (the paper's); 1: theirs.
     - *"random" rows in Q_l^e* (``low_random_rows``). Paper: not stated. Authors: left out (the
       random sub-goal never uses Q_l^e). Default False; True keeps them (ours before).
     - *Schedules* (``alpha_fraction`` / ``exploration_fraction``). Paper: alpha "decays"; no
@@ -183,6 +190,9 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     :param variant: "hiem", "hiem-proxy" (alpha=0), "hiem-low" (alpha=1), "hiem-term"
         (termination fixed to 0) or "h-dqn" (termination 0 and alpha 1)
     :param use_termination: learn and use the termination head (overrides the variant)
+    :param fixed_termination: beta' in the targets of a run without the termination head: 0 (the
+        paper's term = 0: U bootstraps the running option) to 1 (U is the best valid sub-goal's value,
+        the authors' h-DQN and HIEM-term code)
     :param fixed_alpha: constant alpha instead of the schedule (overrides the variant)
     :param max_option_steps: atomic actions after which an option ends (25)
     :param termination_margin: xi of the termination loss (0.005)
@@ -226,7 +236,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     }
     policy: HIEMPolicy
     exploration_schedule: Schedule
-    attributes_before: ClassVar[dict[str, Any]] = {"random_option_end": "steps"}  # saved before issue 18
+    # saved before issue 18 ("random_option_end") and issue 22 ("fixed_termination")
+    attributes_before: ClassVar[dict[str, Any]] = {"random_option_end": "steps", "fixed_termination": 0.0}
 
     def __init__(
         self,
@@ -263,6 +274,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         exclude_reached: bool = False,
         variant: str = "hiem",
         use_termination: bool | None = None,
+        fixed_termination: float = 0.0,
         fixed_alpha: float | None = None,
         max_option_steps: int = 25,
         termination_margin: float = 0.005,
@@ -312,6 +324,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             ("high_exploration_rate", high_exploration_rate, 0, 1, {"or_none": True}),
             ("proxy_exploration_rate", proxy_exploration_rate, 0, 1, {"or_none": True}),
             ("fixed_alpha", fixed_alpha, 0, 1, {"or_none": True}),
+            ("fixed_termination", fixed_termination, 0, 1, {}),
             ("max_option_steps", max_option_steps, 1, None, {"integer": True}),
             ("termination_margin", termination_margin, 0, None, {}),
             ("deliberation_cost", deliberation_cost, 0, None, {}),
@@ -334,6 +347,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         default_term, default_alpha = VARIANTS[variant]
         self.use_termination = default_term if use_termination is None else bool(use_termination)
         self.fixed_alpha = default_alpha if fixed_alpha is None else float(fixed_alpha)
+        self.fixed_termination = float(fixed_termination)
         self.target_update_interval = target_update_interval
         self.exploration_fraction = exploration_fraction
         self.exploration_initial_eps = exploration_initial_eps
@@ -893,9 +907,11 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         :param data: a replay batch (:class:`~hiem_sb3.common.buffers.HIEMReplayBufferSamples`)
         """
         values = self._batch_values(data)
-        if self.use_termination and self.beta_next_from == "target":
+        if not self.use_termination:  # beta' fixed, 0 by default (the paper's term = 0)
+            beta_u = th.full_like(values.q_next, self.fixed_termination).detach()
+        elif self.beta_next_from == "target":
             beta_u = values.beta_next_target
-        else:  # without termination beta' is 0: the zeros of beta_next
+        else:
             beta_u = values.beta_next.detach()
         with th.no_grad():
             switch_cost = self.deliberation_cost if self.use_termination else 0.0

@@ -29,6 +29,7 @@ from hiem_sb3.reproduce.settings import (
     Settings,
     _clean,
     _rows,
+    apply_recipe,
     settings_conflicts,
 )
 
@@ -132,7 +133,7 @@ def choose_settings(args: argparse.Namespace) -> Settings:
         if settings.budget == "paper":
             raise SystemExit("--frames sets a frame budget; --budget paper counts episodes")
         settings = replace(settings, methods=_rows(args.frames), eval_freq=max(args.frames // 5, 1))
-    return settings
+    return apply_recipe(settings)
 
 
 def run(argv: Sequence[str] | None = None) -> dict[str, Any]:

@@ -31,7 +31,7 @@ from hiem_sb3.common.evaluation import Episode, evaluate, exploration
 from hiem_sb3.common.metrics import METRIC_KEYS, EpisodeRecord, summarize
 from hiem_sb3.hiem.acting import OptionCounts, option_summary, upgrade_ends
 from hiem_sb3.reproduce.building import base_vec_env, build_model, make_env, make_vec
-from hiem_sb3.reproduce.settings import FIGURE_METHODS, PROTOCOLS, MethodSpec, Settings, _clean
+from hiem_sb3.reproduce.settings import FIGURE_METHODS, PROTOCOLS, MethodSpec, Settings, _clean, apply_recipe
 
 #: a run's learning curve, one JSON line per evaluation, appended as the run goes
 CURVE_FILE = "curve.jsonl"
@@ -465,7 +465,7 @@ def run_method(
     :param resume: continue from the run's last checkpoint, if it has one (else it starts afresh)
     :return: the run's result (also written to ``methods/<key>/seed<seed>/result.json``)
     """
-    spec = settings.methods[key]
+    spec = apply_recipe(settings).methods[key]  # (the command line applied it already: a no-op then)
     seed = settings.seeds[0] if seed is None else int(seed)
     folder = method_folder(out, key, seed)
     result_path = folder / "result.json"

@@ -57,6 +57,8 @@ class Recipe:
     :param hiem_kwargs: extra constructor arguments of every HIEM-class run (proxy stage, h-DQN, the HIEM rows)
     :param door_frames: door frames are sub-goals of the HIEM-class runs (HIEM's default space); False: the
         catalogue's objects only, the authors' space
+    :param methods: per row (a key of ``Settings.methods``), :class:`MethodSpec` fields this recipe
+        sets for it (``kwargs`` are merged into the row's); :func:`apply_recipe` applies them
     """
 
     name: str
@@ -66,6 +68,14 @@ class Recipe:
     dqn_buffer_size: int | None = None
     hiem_kwargs: dict[str, Any] = field(default_factory=dict)
     door_frames: bool = True
+    methods: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+#: The authors' h-DQN and HIEM-term code (Xin-Ye-1/HIEM, h-DQN/worker.py and HIEM-term/worker.py), where
+#: it departs from the paper's "termination fixed to 0": every target takes beta' = 1 (U is the best valid
+#: sub-goal's value at s', their ``next_terminations = 1``) and an option ends only reached or after 25
+#: steps (their termination test ends in ``and False``: a sub-goal out of sight does not end it)
+AUTHORS_NO_TERMINATION = {"fixed_termination": 1.0, "option_end": "never"}
 
 
 #: The recipes (``hiem-reproduce --recipe``). "efficient" is HindsightDQN's defaults (n-step returns,
@@ -76,7 +86,16 @@ class Recipe:
 #: option ends when a sub-goal comes into view: docs/reproducing.md, "Where the hierarchy fails").
 RECIPES: dict[str, Recipe] = {
     # the authors' sub-goal space and 25-step "random" options
-    "paper": Recipe("paper", hiem_kwargs={"random_option_end": "steps"}, door_frames=False),
+    "paper": Recipe(
+        "paper",
+        hiem_kwargs={"random_option_end": "steps"},
+        door_frames=False,
+        # the h-DQN stage also keeps the proxy stage's proxy frozen (its training call is commented out there)
+        methods={
+            "h-dqn": {"kwargs": AUTHORS_NO_TERMINATION, "freeze": ("proxy",)},
+            "hiem-term": {"kwargs": AUTHORS_NO_TERMINATION},
+        },
+    ),
     "efficient": Recipe(
         "efficient",
         dqn="hindsight",
@@ -87,6 +106,22 @@ RECIPES: dict[str, Recipe] = {
 }
 #: the default recipe (``hiem-reproduce`` without ``--recipe``)
 DEFAULT_RECIPE = "efficient"
+
+
+def apply_recipe(settings: Settings) -> Settings:
+    """``settings`` with its recipe's per-row changes (:attr:`Recipe.methods`) made to its rows;
+    applying it twice changes nothing more.
+
+    :param settings: the run's settings
+    """
+    changes = recipe_of(settings).methods
+    methods = dict(settings.methods)
+    for key, fields in changes.items():
+        if key in methods:
+            spec = methods[key]
+            extra = {k: v for k, v in fields.items() if k != "kwargs"}
+            methods[key] = replace(spec, kwargs={**spec.kwargs, **fields.get("kwargs", {})}, **extra)
+    return replace(settings, methods=methods)
 
 
 def recipe_of(settings: Settings) -> Recipe:
