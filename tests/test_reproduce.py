@@ -487,7 +487,12 @@ def test_the_recipe_picks_the_dqn_rows_algorithm_and_is_part_of_the_settings(tmp
     # only the paper's recipe changes rows (the authors' h-DQN code), and the command line applies it
     assert reproduce.apply_recipe(QUICK) == QUICK
     args = reproduce.parse_args(["--quick", "--recipe", "paper"])
-    assert reproduce.choose_settings(args).methods["h-dqn"].kwargs["fixed_termination"] == 1.0
+    applied = reproduce.choose_settings(args)
+    assert applied.methods["h-dqn"].kwargs["fixed_termination"] == 1.0
+    # a paper-recipe folder whose h-DQN result came from the paper's term = 0 refuses to mix the two
+    (tmp_path / "methods" / "h-dqn" / "seed0").mkdir(parents=True)
+    (tmp_path / "methods" / "h-dqn" / "seed0" / "result.json").write_text("{}")
+    assert reproduce.settings_conflicts(paper, _clean(asdict(applied)), tmp_path) == ["methods.h-dqn"]
     assert reproduce.settings_conflicts(paper, efficient, tmp_path) == ["recipe"]
     older = {k: v for k, v in paper.items() if k != "recipe"}
     assert reproduce.settings_conflicts(older, paper, tmp_path) == []
