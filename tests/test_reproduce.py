@@ -324,6 +324,8 @@ def test_the_paper_budget_carries_the_authors_settings() -> None:
         authors_no_head = key in ("h-dqn", "hiem-term")
         assert (m.fixed_termination, m.option_end) == ((1.0, "never") if authors_no_head else (0.0, "invalid")), key
         assert settings.methods[key].freeze == (() if key == "proxy" else ("proxy",)), key
+        # the HIEM rows start with h-DQN's RMSProp state, as the authors' restore did
+        assert settings.methods[key].init_optimizer == key.startswith("hiem"), key
         assert replay_ratio(m.batch_size, m.gradient_steps, m.train_freq.frequency, m.n_envs) == 0.64, key
         assert (m.buffer_size, m.batch_size, m.learning_rate, m.target_update_interval) == (10_000, 64, 1e-4, 100_000)
         assert (m.gamma, m.max_grad_norm, m.max_option_steps, m.tau) == (0.99, 40.0, 25, 1.0), key
@@ -493,6 +495,12 @@ def test_the_recipe_picks_the_dqn_rows_algorithm_and_is_part_of_the_settings(tmp
     (tmp_path / "methods" / "h-dqn" / "seed0").mkdir(parents=True)
     (tmp_path / "methods" / "h-dqn" / "seed0" / "result.json").write_text("{}")
     assert reproduce.settings_conflicts(paper, _clean(asdict(applied)), tmp_path) == ["methods.h-dqn"]
+    # a row field added since (at its default) is no change
+    without = {
+        **paper,
+        "methods": {k: {f: v for f, v in m.items() if f != "init_optimizer"} for k, m in paper["methods"].items()},
+    }
+    assert reproduce.settings_conflicts(without, paper, tmp_path) == []
     assert reproduce.settings_conflicts(paper, efficient, tmp_path) == ["recipe"]
     older = {k: v for k, v in paper.items() if k != "recipe"}
     assert reproduce.settings_conflicts(older, paper, tmp_path) == []

@@ -92,3 +92,26 @@ def test_a_source_of_other_sizes_or_missing_is_a_clear_error(env, hdqn_path, tmp
         model.init_from(hdqn_path, parts=("high",))
     with pytest.raises(FileNotFoundError, match="no saved model"):
         model.init_from(tmp_path / "missing.zip", parts=("high",))
+
+
+@pytest.mark.parametrize("carried", [False, True])
+def test_the_optimiser_state_of_the_copied_parts_comes_along_if_asked(env, hdqn_path, carried):
+    # the authors' restore brought RMSProp's running averages along with the weights
+    source = HIEM.load(hdqn_path)
+    held = {id(p): s["square_avg"].clone() for p, s in source.policy.optimizer_high.state.items()}
+    parts = ("high.reduce", "high.seg_fc", "high.depth_fc", "high.target_fc", "high.fusion", "high.q_head")
+    model = HIEM("CnnPolicy", env, seed=2, **KW).init_from(hdqn_path, parts=parts, optimizer_state=carried)
+    optimizer = model.policy.optimizer_high
+    copied = [p for name, p in model.policy.high.named_parameters() if not name.startswith("term_head")]
+    sources = [p for name, p in source.policy.high.named_parameters() if not name.startswith("term_head")]
+    assert all(torch.count_nonzero(held[id(p)]) > 0 for p in sources), "the source's averages are not all zeros"
+    for p in model.policy.high.term_head.parameters():
+        assert p not in optimizer.state, "the termination head was not copied: it starts afresh"
+    before = [held[id(p)] for p in sources]
+    source_steps = float(source.policy.optimizer_high.state[sources[0]]["step"])
+    model.learn(model.learning_starts + 2 * model.train_freq.frequency)
+    for p, average in zip(copied, before, strict=True):
+        now = optimizer.state[p]["square_avg"]
+        if carried:  # RMSprop: alpha * the carried average + (1 - alpha) g^2, at least the former
+            assert torch.all(now >= optimizer.defaults["alpha"] ** 2 * average * (1 - 1e-6))
+        assert float(optimizer.state[p]["step"]) == model._n_updates + (source_steps if carried else 0.0)

@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecTransposeImage
 from hiem_envs.memory import check_memory
 from hiem_sb3.common.buffers import HIEMFrame, HIEMReplayBuffer, unit_float
 from hiem_sb3.common.frames import configure_threads, make_frame, max_depth_of
-from hiem_sb3.common.staged import check_parts, copy_parts, load_source, set_frozen
+from hiem_sb3.common.staged import check_parts, copy_optimizer_state, copy_parts, load_source, set_frozen
 from hiem_sb3.common.subgoals import HISTORY_LENGTH
 from hiem_sb3.common.vec_env import ShallowVecTransposeImage
 
@@ -338,6 +338,7 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         source: str | os.PathLike[str] | BaseAlgorithm,
         parts: Sequence[str],
         freeze: Sequence[str] = (),
+        optimizer_state: bool = False,
     ) -> SelfAlgo:
         """Start from parts of a saved model, and freeze some: the authors' staged training.
 
@@ -350,11 +351,15 @@ class ObjectSearchOffPolicyAlgorithm(OffPolicyAlgorithm):
         :param source: a model of the same class and sizes, or the path of its saved ``.zip``
         :param parts: parts to copy
         :param freeze: parts to freeze (copied or not)
+        :param optimizer_state: also copy the copied parameters' optimiser state (RMSprop's running
+            averages), as the authors' restore of every variable did; False: it starts afresh
         :return: this model, so that the call chains
         """
         parts, frozen = check_parts(self.policy, parts), check_parts(self.policy, freeze)
         src = load_source(source, type(self))
         copy_parts(self.policy, src.policy, parts)
+        if optimizer_state:
+            copy_optimizer_state(self, src, parts)
         self.frozen_parts = tuple(dict.fromkeys((*self.frozen_parts, *frozen)))
         set_frozen(self.policy, self.frozen_parts)
         return self

@@ -81,6 +81,34 @@ def copy_parts(dest: th.nn.Module, src: th.nn.Module, parts: Sequence[str]) -> N
         target.load_state_dict(state)
 
 
+def _optimizers(model: BaseAlgorithm) -> list[th.optim.Optimizer]:
+    policy: Any = model.policy
+    return list(policy.optimizers()) if hasattr(policy, "optimizers") else [policy.optimizer]
+
+
+def copy_optimizer_state(dest: BaseAlgorithm, src: BaseAlgorithm, parts: Sequence[str]) -> int:
+    """Copy the optimiser state of each part's parameters (RMSprop's running average of squared
+    gradients and its step count) from ``src``'s optimisers to ``dest``'s, as a restore of the
+    authors' TensorFlow checkpoints did with the weights; the other parameters keep theirs.
+
+    :param dest: the model written to
+    :param src: the model read from (the same policy class and sizes)
+    :param parts: dotted module paths, as from :func:`check_parts`
+    :return: the parameters whose state was copied (those with none in ``src`` are left alone)
+    """
+    held = {id(p): state for optimizer in _optimizers(src) for p, state in optimizer.state.items()}
+    owner = {id(p): o for o in _optimizers(dest) for group in o.param_groups for p in group["params"]}
+    copied = 0
+    for path in parts:
+        pairs = zip(_module(dest.policy, path).parameters(), _module(src.policy, path).parameters(), strict=True)
+        for to, of in pairs:
+            state, optimizer = held.get(id(of)), owner.get(id(to))
+            if state and optimizer is not None:
+                optimizer.state[to] = {k: v.detach().clone() if th.is_tensor(v) else v for k, v in state.items()}
+                copied += 1
+    return copied
+
+
 def set_frozen(policy: th.nn.Module, parts: Sequence[str]) -> None:
     """Stop gradients into each part (and its target twin): losses on them are then skipped.
 

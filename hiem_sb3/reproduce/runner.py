@@ -428,11 +428,12 @@ def _init_from_stage(model: Any, spec: MethodSpec, out: Path, seed: int) -> dict
     source = method_folder(out, spec.init_from, seed) / "model.zip"
     if not source.exists():
         raise FileNotFoundError(f"{spec.label} starts from {spec.init_from!r}, seed {seed}: no {source}")
-    model.init_from(source, parts=spec.init_parts, freeze=spec.freeze)
+    model.init_from(source, parts=spec.init_parts, freeze=spec.freeze, optimizer_state=spec.init_optimizer)
     src = type(model).load(source, device="cpu")
     return {
         "from": spec.init_from,
         "parts": list(spec.init_parts),
+        "optimizer_state": spec.init_optimizer,
         "frozen": list(model.frozen_parts),
         "source": {p: part_fingerprint(src, p) for p in spec.init_parts},
         "start": {p: part_fingerprint(model, p) for p in spec.init_parts},

@@ -29,6 +29,8 @@ class MethodSpec:
     :param init_from: the stage (another key) whose model, of the same seed, this one starts from
     :param init_parts: the policy parts copied from it (:meth:`HIEM.init_from`)
     :param freeze: the parts kept frozen during training
+    :param init_optimizer: also copy the copied parts' optimiser state (the authors' restore of every
+        variable, RMSProp's slots included); False: their optimiser starts afresh
     :param row: a row of the table (False: a stage only, e.g. the proxy pretraining)
     """
 
@@ -41,6 +43,7 @@ class MethodSpec:
     init_from: str | None = None
     init_parts: tuple[str, ...] = ()
     freeze: tuple[str, ...] = ()
+    init_optimizer: bool = False
     row: bool = True
 
 
@@ -91,9 +94,11 @@ RECIPES: dict[str, Recipe] = {
         hiem_kwargs={"random_option_end": "steps"},
         door_frames=False,
         # the h-DQN stage also keeps the proxy stage's proxy frozen (its training call is commented out there)
+        # the HIEM rows start with h-DQN's RMSProp state too, as the authors' restore of every variable did
         methods={
             "h-dqn": {"kwargs": AUTHORS_NO_TERMINATION, "freeze": ("proxy",)},
-            "hiem-term": {"kwargs": AUTHORS_NO_TERMINATION},
+            "hiem-term": {"kwargs": AUTHORS_NO_TERMINATION, "init_optimizer": True},
+            **{key: {"init_optimizer": True} for key in ("hiem", "hiem-low", "hiem-proxy", "hiem-perception")},
         },
     ),
     "efficient": Recipe(
@@ -412,10 +417,12 @@ def settings_conflicts(previous: dict[str, Any], current: dict[str, Any], out: P
         if k not in ("methods", "seeds") and previous.get(k, defaults.get(k)) != current.get(k, defaults.get(k))
     )
     before, now = previous.get("methods", {}), current.get("methods", {})
+    # a row field added since the folder was written had its default value then
+    spec_defaults = _clean(asdict(MethodSpec("", "")))
     for key in sorted(set(before) & set(now)):
         folder = out / "methods" / key
         saved = (folder / "result.json").exists() or any(folder.glob("seed*/result.json"))
-        if before[key] != now[key] and saved:
+        if {**spec_defaults, **before[key]} != {**spec_defaults, **now[key]} and saved:
             changed.append(f"methods.{key}")
     return changed
 
