@@ -295,6 +295,8 @@ LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 #: The paper's budget, the authors' settings (as their public code, Xin-Ye-1/HIEM, has them): proxy
 #: 100,000, h-DQN 200,000 and HIEM 300,000 episodes (every other learned row the HIEM stage's 300,000),
 #: training stopping on the episode count (frames only a cap, 500 per episode); episodes of 500 steps;
+#: the h-DQN stage (and HIEM-term) as the authors' code runs it rather than as the paper describes it
+#: (:data:`AUTHORS_NO_TERMINATION`, the proxy frozen there too);
 #: replay 10,000 transitions (the efficient recipe's DQN keeps its 200,000); batch 64; RMSProp at
 #: 1e-4; the replay ratio 0.64 (one batch of 64 per network every 100 frames); target copies every
 #: 100,000 frames; gamma 0.99; gradient norm clipped at 40; options of at most 25 steps; epsilon
@@ -322,8 +324,16 @@ LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 #:   about 1.7 times as long (an estimate);
 #: - the first ``learning_starts`` = 5,000 frames act at random at every level, to fill the replay
 #:   before the first update (the authors' warm-up is not known);
-#: - RMSProp is torch's (``alpha`` 0.99, ``eps`` 1e-8); the authors' was TensorFlow 1's, whose defaults
-#:   are 0.9 and 1e-10 (the values they passed are not known);
+#: - RMSProp is torch's (``alpha`` 0.99, ``eps`` 1e-8 added to the root, running averages starting at 0);
+#:   the authors' was TensorFlow 1's with only the learning rate passed, so its defaults: decay 0.9,
+#:   epsilon 1e-10 inside the root, averages starting at 1 (the HIEM rows do start with h-DQN's
+#:   averages, as the authors' restore did: ``init_optimizer``);
+#: - the h-DQN stage's high level starts fresh: the authors' started from a checkpoint of theirs
+#:   (``result1_mt_for_pretrain``) whose training is not published; their h-DQN also trained a
+#:   termination head and Q_l^e that the HIEM stage throws away, which ours leaves out;
+#: - beta' is forced to 1 in the targets wherever an option ended on its own (reached, lost or capped);
+#:   the authors' HIEM code forces it only where the sub-goal is no longer valid, so that a reached
+#:   sub-goal's target still reads the head's beta' there, though the option ends in acting;
 #: - the proxy stage approximates the authors' approach task ("every label a target") by an h-DQN
 #:   whose high level picks uniformly among the valid sub-goals, without their optional curriculum;
 #: - DQN and OC decay epsilon 1 -> 0.1 over the first 10% of their frames (``exploration_fraction``)
