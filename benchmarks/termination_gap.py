@@ -23,6 +23,7 @@ import numpy as np
 import torch as th
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
+from hiem_envs.pooling import POOLED_KEYS
 from hiem_sb3 import HIEM, load_pretrained, make_episodes, pretrained_info
 from hiem_sb3.hiem import fused
 from hiem_sb3.hiem.acting import option_summary
@@ -96,7 +97,12 @@ def main() -> None:
         model = load_pretrained(args.agent, env=env)
     else:
         env = gym.make("ObjectSearch-v0", scene="apartment", resolution=32)
-        model = HIEM.load(args.model, env=env)
+        # a run's model was trained on the vector env's per-pose pooled keys, which only speed pooling
+        # up (the same inputs, bit for bit): it plays the plain env, as a shipped agent does
+        saved = HIEM.load(args.model).observation_space
+        assert isinstance(saved, gym.spaces.Dict)
+        plain = gym.spaces.Dict({k: v for k, v in saved.spaces.items() if k not in POOLED_KEYS})
+        model = HIEM.load(args.model, env=env, custom_objects={"observation_space": plain})
     if not isinstance(model, HIEM):
         raise SystemExit(f"{args.model or args.agent} is a {type(model).__name__}, not a HIEM model")
     counted = model._eval_options.ends.copy()
