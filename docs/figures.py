@@ -84,6 +84,13 @@ PAPER_BUDGET = Input(
 )
 
 
+PAPER_BUDGET_CURVES = Input(
+    "table1_paper_budget",
+    "bash examples/paper_budget.sh --publish (the running paper-budget run's curve.jsonl files)",
+    optional=True,
+)
+
+
 def _read_results(source: Input) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """A ``hiem-reproduce`` results.json: its rows' summaries, in order, and its settings."""
     summary = json.loads(source.path.read_text())
@@ -189,6 +196,42 @@ def draw_paper_budget_curves(path: Path) -> None:
     draw_table1_curves(path, PAPER_BUDGET)
 
 
+def _curve_files(folder: Path) -> list[tuple[str, list[dict[str, Any]]]]:
+    """``(name, points)`` of each published ``methods_<row>_seed<k>.jsonl`` of a folder, in name order."""
+    curves = []
+    for file in sorted(folder.glob("methods_*.jsonl")):
+        points = [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+        if points:
+            curves.append((file.stem.removeprefix("methods_"), points))
+    return curves
+
+
+def _run_label(name: str, kind: str = "") -> str:
+    """``h-dqn_seed0`` -> "h-dqn, seed 0"; with ``kind`` "superseded", ``h-dqn_seed0_paper_text`` ->
+    "h-dqn, seed 0, superseded (paper text)"."""
+    row, _, rest = name.partition("_seed")
+    seed, _, tag = rest.partition("_")
+    label = f"{row}, seed {seed}"
+    return f"{label}, {kind} ({tag.replace('_', ' ')})" if kind and tag else f"{label}, {kind}" if kind else label
+
+
+def draw_paper_budget_progress(path: Path) -> None:
+    """The paper-budget run as it grows: each run's evaluation SPL at every curve point so far
+    (``docs/table1_paper_budget/*.jsonl``, the runs it replaced in ``superseded/`` too), against its
+    training frames and wall time.
+
+    :param path: the PNG to write
+    """
+    from hiem_sb3.reproduce.report import plot_curves
+
+    folder = PAPER_BUDGET_CURVES.path
+    rows = [{"label": _run_label(name), "curve": points} for name, points in _curve_files(folder)]
+    rows += [{"label": _run_label(name, "superseded"), "curve": p} for name, p in _curve_files(folder / "superseded")]
+    if not rows:
+        raise ValueError(f"{folder} holds no curve (methods_<row>_seed<k>.jsonl)")
+    plot_curves(rows, path, "evaluation SPL, paper budget (so far)")
+
+
 @contextlib.contextmanager
 def _agent_episode() -> Iterator[tuple[Any, Any, Any]]:
     """The shipped agent, its env and its documented episode, the agent's draws seeded and at the authors' epsilon."""
@@ -260,6 +303,13 @@ FIGURES: dict[str, Figure] = {
             "Table I's learning curves at the paper's budget",
             (PAPER_BUDGET,),
         ),
+        Figure(
+            "table1_paper_budget_progress",
+            "table1_paper_budget_progress.png",
+            draw_paper_budget_progress,
+            "the paper-budget run's curves as they grow",
+            (PAPER_BUDGET_CURVES,),
+        ),
         Figure("hiem_apartment_path", "hiem_apartment_path.png", draw_agent_path, "hiem-apartment's path"),
         Figure("hiem_apartment_episode", "hiem_apartment_episode.gif", draw_agent_episode, "that episode as a GIF"),
     )
@@ -296,7 +346,7 @@ def _missing(figures: Sequence[Figure]) -> tuple[list[Figure], list[str]]:
     """The figures that can be drawn, and what stops the others: a skip message (optional input) or an error."""
     ready, errors = [], []
     for figure in figures:
-        absent = [i for i in figure.inputs if not i.path.is_file()]
+        absent = [i for i in figure.inputs if not i.path.exists()]
         if not absent:
             ready.append(figure)
         for source in absent:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import re
 import shutil
 import subprocess
@@ -114,6 +115,38 @@ def test_the_paper_budget_curves_are_skipped_without_their_file(figures, tmp_pat
     assert "skipped table1_paper_budget_curves" in said and "table1_paper_budget.json" in said
     assert "hiem-reproduce --budget paper" in said
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_paper_budget_progress_draws_every_published_curve(figures, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(figures, "DATA_DIR", tmp_path)
+    # no published curves yet: skipped, naming the command that publishes them
+    assert figures.main(["--only", "table1_paper_budget_progress", "--out", str(tmp_path)]) == []
+    assert "paper_budget.sh --publish" in capsys.readouterr().out
+    curves = tmp_path / "table1_paper_budget"
+    (curves / "superseded").mkdir(parents=True)
+
+    def write(path, spls):
+        points = [
+            {
+                "timesteps": 4_000_000 * (k + 1),
+                "episodes": 10_000 * (k + 1),
+                "wall_s": 600.0 * (k + 1),
+                "spl": spl,
+                "success_rate": 2 * spl,
+            }
+            for k, spl in enumerate(spls)
+        ]
+        path.write_text("".join(json.dumps(p) + "\n" for p in points))
+
+    write(curves / "methods_proxy_seed0.jsonl", [0.05, 0.08, 0.1])
+    write(curves / "methods_h-dqn_seed0.jsonl", [0.09])
+    write(curves / "superseded" / "methods_h-dqn_seed0_paper_text.jsonl", [0.08, 0.12])
+    assert figures._run_label("h-dqn_seed0_paper_text", "superseded") == "h-dqn, seed 0, superseded (paper text)"
+    written = figures.main(["--only", "table1_paper_budget_progress", "--out", str(tmp_path / "out")])
+    img = check_picture(written[0], min_width=1000, min_height=400)
+    # three runs in three colours, beside black text on white
+    colours = {tuple(c) for c in img.reshape(-1, 3)[::7] if len(set(c)) > 1 and c.max() - c.min() > 80}
+    assert len(colours) >= 3
 
 
 def test_a_failed_drawing_leaves_the_old_picture(figures, tmp_path, monkeypatch):
