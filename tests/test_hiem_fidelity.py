@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from hiem_sb3.hiem import fused
 from hiem_sb3.hiem import losses as losses_module
 from hiem_sb3.hiem.hiem import head_termination_loss
 from tests.test_hiem import SOFA, TV, FakeObjectSearchEnv, small_model
@@ -110,6 +111,40 @@ def test_without_a_head_the_targets_take_the_fixed_termination(fixed: float, mon
         assert (~ended).any() and not th.allclose(running, q_t[rows, best])
     expected = data.extrinsic_rewards + model.gamma * (1 - data.dones) * u
     assert th.allclose(target_r, expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("beta_forced", ["ends", "invalid"])
+def test_where_beta_is_forced_to_one(beta_forced: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # "ends": wherever the option ended on its own; "invalid": only where its sub-goal is gone (the authors')
+    model = small_model(beta_forced=beta_forced)
+    data = _batch(model)
+    data = data._replace(forced_ends=th.ones_like(data.forced_ends))  # every row ended on its own
+    with th.no_grad():  # the target head never terminates
+        model.policy.high_target.term_head.weight.zero_()
+        model.policy.high_target.term_head.bias.fill_(-30.0)
+    seen: list[th.Tensor] = []
+    original = losses_module.high_level_target
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        out = original(*args, **kwargs)
+        seen.append(out[1])  # U
+        return out
+
+    monkeypatch.setattr(losses_module, "high_level_target", spy)
+    autograd_loss = model.compute_losses(data)["high_loss"]
+    # the hand-written update computes the same targets (its loss, on the same batch and weights)
+    by_hand, _ = fused.gradient_step(model, data)
+    assert th.allclose(by_hand["high_loss"], autograd_loss.detach(), rtol=1e-5)
+    with th.no_grad():
+        q_t, _ = model.policy.high_target(data.next_seg, data.next_depth, data.target)
+        q_o, _ = model.policy.high(data.next_seg, data.next_depth, data.target)
+    rows = th.arange(len(data.subgoals))
+    best = q_t[rows, q_o.masked_fill(~data.next_valid, -th.inf).argmax(1)]
+    running = q_t[rows, data.subgoals]
+    valid = data.next_valid[rows, data.subgoals]
+    assert valid.any() and not th.allclose(best[valid], running[valid])
+    expected = best if beta_forced == "ends" else th.where(valid, running, best)
+    assert th.allclose(seen[-1], expected, atol=1e-6)
 
 
 def _tv_rows(buffer: Any, model: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -295,6 +330,7 @@ def test_bad_fidelity_arguments() -> None:
         {"proxy_terminal": "lost"},
         {"termination_update": "all"},
         {"beta_next_from": "average"},
+        {"beta_forced": "never"},
     ):
         with pytest.raises(ValueError, match="valid choices"):
             small_model(**kwargs)

@@ -326,6 +326,9 @@ def test_the_paper_budget_carries_the_authors_settings() -> None:
         assert settings.methods[key].freeze == (() if key == "proxy" else ("proxy",)), key
         # the HIEM rows start with h-DQN's RMSProp state, as the authors' restore did
         assert settings.methods[key].init_optimizer == key.startswith("hiem"), key
+        # and force beta' to 1 only where the sub-goal is gone, as the authors' HIEM code does
+        heads = key in ("hiem", "hiem-low", "hiem-proxy")
+        assert m.beta_forced == ("invalid" if heads else "ends"), key
         assert replay_ratio(m.batch_size, m.gradient_steps, m.train_freq.frequency, m.n_envs) == 0.64, key
         assert (m.buffer_size, m.batch_size, m.learning_rate, m.target_update_interval) == (10_000, 64, 1e-4, 100_000)
         assert (m.gamma, m.max_grad_norm, m.max_option_steps, m.tau) == (0.99, 40.0, 25, 1.0), key

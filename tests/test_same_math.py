@@ -134,7 +134,7 @@ class Reference:
             beta_u = beta_next_target if m.beta_next_from == "target" else beta_next.detach()
         with th.no_grad():
             still_valid = d.next_valid[rows, sg]
-            chosen = still_valid & (d.forced_ends < 0.5)
+            chosen = still_valid & ((d.forced_ends < 0.5) | (m.beta_forced == "invalid"))
             beta = th.where(chosen, beta_u[rows, sg], th.ones_like(d.forced_ends))
             best = masked(q_next.detach(), d.next_valid).argmax(1)
             u = (1 - beta) * q_next_target[rows, sg] + beta * q_next_target[rows, best]
@@ -367,6 +367,7 @@ CASES: dict[str, dict[str, Any]] = {
     },
     "h-dqn": {"variant": "h-dqn"},
     "h-dqn, the authors' code": {"variant": "h-dqn", "fixed_termination": 1.0, "option_end": "never"},
+    "beta' forced only where invalid": {"random_option_end": "steps", "beta_forced": "invalid"},
     "hiem-proxy": {"variant": "hiem-proxy"},
     "hiem-term": {"variant": "hiem-term"},
 }

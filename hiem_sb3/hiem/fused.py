@@ -350,7 +350,8 @@ def _gradient_step(m: Any, data: Any, learns: Learning) -> tuple[dict[str, th.Te
     else:  # no head: beta' fixed (0 by default, the paper's term = 0)
         beta_next, beta_u = th.zeros_like(q_next), th.full_like(q_next, m.fixed_termination)
     switch_cost = m.deliberation_cost if m.use_termination else 0.0
-    target_r = batch_target(data, q_next_target, q_next, beta_u, m.gamma, switch_cost, m.return_lower_bound)
+    forced = m.beta_forced == "ends"
+    target_r = batch_target(data, q_next_target, q_next, beta_u, m.gamma, switch_cost, m.return_lower_bound, forced)
     residual = q[rows, sg] - target_r
     losses = {"high_loss": residual.square().mean()}
 

@@ -49,6 +49,9 @@ PROXY_TERMINALS = ("reached", "reached_or_lost")
 TERMINATION_UPDATES = ("head", "trunk")
 #: beta_next_from choices: the target network (the authors'), the online network (ours before)
 BETA_SOURCES = ("target", "online")
+#: beta_forced choices: beta' = 1 in U wherever the option ended on its own (ours), only where the sub-goal
+#: is no longer valid (the authors' HIEM code)
+BETA_FORCED = ("ends", "invalid")
 
 
 def _as_threshold(value: Any) -> float | np.ndarray:
@@ -123,6 +126,10 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
       ``"head"``; ``"trunk"``: equation 5 at s' through the whole high-level net (ours before).
     - *beta' in U* (``beta_next_from``). Paper: not stated. Authors: the target network's.
       Default ``"target"``; ``"online"`` (ours before).
+    - *Where beta' is forced to 1 in U* (``beta_forced``). Paper: not stated. Authors: only where the
+      sub-goal is no longer valid in s' (``"invalid"``), so the target of a step that reached its
+      sub-goal or hit the cap still reads the head's beta'. Default ``"ends"`` (ours): wherever the
+      option ended on its own (reached, lost, capped), as it does in acting.
     - *beta' without a termination head* (``fixed_termination``, the variants "h-dqn" and
       "hiem-term"). Paper: term = 0, the option's own value Q'_h(s', sg) is bootstrapped. Authors'
       h-DQN and HIEM-term code: beta' = 1 in every target (their ``next_terminations = 1``), so U is
@@ -184,6 +191,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     :param termination_update: "head" (the authors': termination layer only, loss at s) or
         "trunk" (equation 5 at s' through the whole high-level net)
     :param beta_next_from: network giving beta' in U: "target" (the authors') or "online"
+    :param beta_forced: beta' = 1 in U wherever the option ended on its own ("ends", default) or only
+        where the sub-goal is no longer valid in s' ("invalid", the authors' HIEM code)
     :param low_random_rows: train Q_l^e on "random"-sub-goal rows too (False: the authors')
     :param exclude_reached: sub-goals already reached in the current frame are not valid choices
         (issue 11: under random acting 32% of chosen object sub-goals were; False: the paper's)
@@ -236,8 +245,12 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
     }
     policy: HIEMPolicy
     exploration_schedule: Schedule
-    # saved before issue 18 ("random_option_end") and issue 22 ("fixed_termination")
-    attributes_before: ClassVar[dict[str, Any]] = {"random_option_end": "steps", "fixed_termination": 0.0}
+    # saved before issue 18 ("random_option_end") and issue 22 ("fixed_termination", "beta_forced")
+    attributes_before: ClassVar[dict[str, Any]] = {
+        "random_option_end": "steps",
+        "fixed_termination": 0.0,
+        "beta_forced": "ends",
+    }
 
     def __init__(
         self,
@@ -270,6 +283,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         proxy_terminal: str = "reached",
         termination_update: str = "head",
         beta_next_from: str = "target",
+        beta_forced: str = "ends",
         low_random_rows: bool = False,
         exclude_reached: bool = False,
         variant: str = "hiem",
@@ -306,6 +320,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             ("proxy_terminal", proxy_terminal, PROXY_TERMINALS),
             ("termination_update", termination_update, TERMINATION_UPDATES),
             ("beta_next_from", beta_next_from, BETA_SOURCES),
+            ("beta_forced", beta_forced, BETA_FORCED),
             ("termination_value", termination_value, TERMINATION_VALUES),
         ):
             if value not in choices:
@@ -365,6 +380,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
         self.proxy_terminal = proxy_terminal
         self.termination_update = termination_update
         self.beta_next_from = beta_next_from
+        self.beta_forced = beta_forced
         self.low_random_rows = low_random_rows
         self.exclude_reached = exclude_reached
         self._n_episodes = 0
@@ -917,7 +933,8 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             switch_cost = self.deliberation_cost if self.use_termination else 0.0
             q_next = values.q_next.detach()
             bound = self.return_lower_bound
-            target_r = batch_target(data, values.q_next_target, q_next, beta_u, self.gamma, switch_cost, bound)
+            forced = self.beta_forced == "ends"
+            target_r = batch_target(data, values.q_next_target, q_next, beta_u, self.gamma, switch_cost, bound, forced)
         is_object = (data.subgoals != self.random_subgoal).float()
         losses = {
             "high_loss": F.mse_loss(chosen(values.q, data.subgoals), target_r),

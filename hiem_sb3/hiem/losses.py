@@ -86,6 +86,7 @@ def batch_target(
     gamma: float,
     switch_cost: float,
     lower_bound: bool,
+    forced: bool = True,
 ) -> th.Tensor:
     """:func:`high_level_target`'s R on a replay batch, bounded below by its observed returns if asked.
 
@@ -96,6 +97,8 @@ def batch_target(
     :param gamma: discount
     :param switch_cost: value lost by a switch the termination head decides
     :param lower_bound: R = max(R, the discounted return observed from s) (lower-bound Q-learning)
+    :param forced: beta' is 1 where the option ended on its own (reached, lost, capped) as well as where
+        its sub-goal is no longer valid; False: only the latter (the authors' HIEM code)
     """
     target_r, _ = high_level_target(
         q_next_target,
@@ -103,7 +106,7 @@ def batch_target(
         beta_next,
         data.subgoals,
         data.next_valid,
-        data.forced_ends,
+        data.forced_ends if forced else th.zeros_like(data.forced_ends),
         data.extrinsic_rewards,
         data.dones,
         gamma,

@@ -98,7 +98,11 @@ RECIPES: dict[str, Recipe] = {
         methods={
             "h-dqn": {"kwargs": AUTHORS_NO_TERMINATION, "freeze": ("proxy",)},
             "hiem-term": {"kwargs": AUTHORS_NO_TERMINATION, "init_optimizer": True},
-            **{key: {"init_optimizer": True} for key in ("hiem", "hiem-low", "hiem-proxy", "hiem-perception")},
+            # and force beta' to 1 only where the sub-goal is no longer valid, as the authors' HIEM code does
+            **{
+                key: {"init_optimizer": True, "kwargs": {"beta_forced": "invalid"}}
+                for key in ("hiem", "hiem-low", "hiem-proxy", "hiem-perception")
+            },
         },
     ),
     "efficient": Recipe(
@@ -296,7 +300,8 @@ LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 #: 100,000, h-DQN 200,000 and HIEM 300,000 episodes (every other learned row the HIEM stage's 300,000),
 #: training stopping on the episode count (frames only a cap, 500 per episode); episodes of 500 steps;
 #: the h-DQN stage (and HIEM-term) as the authors' code runs it rather than as the paper describes it
-#: (:data:`AUTHORS_NO_TERMINATION`, the proxy frozen there too);
+#: (:data:`AUTHORS_NO_TERMINATION`, the proxy frozen there too); in the HIEM rows, beta' forced to 1
+#: only where the sub-goal is no longer valid (``beta_forced="invalid"``) and h-DQN's RMSProp state;
 #: replay 10,000 transitions (the efficient recipe's DQN keeps its 200,000); batch 64; RMSProp at
 #: 1e-4; the replay ratio 0.64 (one batch of 64 per network every 100 frames); target copies every
 #: 100,000 frames; gamma 0.99; gradient norm clipped at 40; options of at most 25 steps; epsilon
@@ -331,9 +336,6 @@ LAPTOP = Settings(budget="laptop", methods=_rows(450_000))
 #: - the h-DQN stage's high level starts fresh: the authors' started from a checkpoint of theirs
 #:   (``result1_mt_for_pretrain``) whose training is not published; their h-DQN also trained a
 #:   termination head and Q_l^e that the HIEM stage throws away, which ours leaves out;
-#: - beta' is forced to 1 in the targets wherever an option ended on its own (reached, lost or capped);
-#:   the authors' HIEM code forces it only where the sub-goal is no longer valid, so that a reached
-#:   sub-goal's target still reads the head's beta' there, though the option ends in acting;
 #: - the proxy stage approximates the authors' approach task ("every label a target") by an h-DQN
 #:   whose high level picks uniformly among the valid sub-goals, without their optional curriculum;
 #: - DQN and OC decay epsilon 1 -> 0.1 over the first 10% of their frames (``exploration_fraction``)
