@@ -404,12 +404,11 @@ class HIEMReplayBuffer(ReplayBuffer):
         :param raw: arrays named as :meth:`raw_layout` says (``seg``, ``depth`` and ``channel`` may be
             float32 in [0, 1] already, as :func:`unit_float` makes them)
         """
-        seg_both, depth_both = (
-            th.from_numpy(raw[name]).to(self.device)  # scaled already (the concurrent learner's slots)
-            if raw[name].dtype == np.float32
-            else unit_float(raw[name], self.device)
-            for name in ("seg", "depth")
-        )
+
+        def unit(a: np.ndarray) -> th.Tensor:  # float32: scaled already (the concurrent learner's slots)
+            return th.from_numpy(a).to(self.device) if a.dtype == np.float32 else unit_float(a, self.device)
+
+        seg_both, depth_both = unit(raw["seg"]), unit(raw["depth"])
         seg, next_seg, depth, next_depth = seg_both[:, :-1], seg_both[:, 1:], depth_both[:, :-1], depth_both[:, 1:]
         dones = raw["dones"] * (1.0 - raw["timeouts"])
 
@@ -436,13 +435,9 @@ class HIEMReplayBuffer(ReplayBuffer):
             valid=th.as_tensor(raw["valid"], device=self.device),
             next_valid=th.as_tensor(raw["next_valid"], device=self.device),
             returns=f32(raw["returns"]),
-            channel=(
-                th.zeros((len(raw["subgoals"]), 0), device=self.device)
-                if "channel" not in raw
-                else th.from_numpy(raw["channel"]).to(self.device)
-                if raw["channel"].dtype == np.float32
-                else unit_float(raw["channel"], self.device)
-            ),
+            channel=unit(raw["channel"])
+            if "channel" in raw
+            else th.zeros((len(raw["subgoals"]), 0), device=self.device),
         )
 
     def _get_samples(  # type: ignore[override]

@@ -141,7 +141,14 @@ class _Slot:
         self.n_batches = n_batches
         self.arrays = {name: _shared_array((n_batches, *shape), dtype) for name, (shape, dtype) in layout.items()}
         self.scaled = {
-            name: _shared_array((n_batches, *shape), np.dtype(np.float32))
+            name: _shared_array((n_batches, *shape), dtype) for name, (shape, dtype) in self._scaled(layout).items()
+        }
+
+    @staticmethod
+    def _scaled(layout: dict[str, tuple[tuple[int, ...], np.dtype]]) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """The float32 room of the layout's uint8 maps."""
+        return {
+            name: (shape, np.dtype(np.float32))
             for name, (shape, dtype) in layout.items()
             if name in MAPS and np.dtype(dtype) == np.uint8
         }
@@ -149,9 +156,8 @@ class _Slot:
     @classmethod
     def nbytes(cls, layout: dict[str, tuple[tuple[int, ...], np.dtype]], n_batches: int) -> int:
         """Bytes of a slot of ``n_batches`` batches of this layout, scaled maps included."""
-        scaled = sum(4 * int(np.prod(shape)) for name, (shape, dtype) in layout.items() if name in MAPS)
-        plain = sum(int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in layout.values())
-        return n_batches * (plain + scaled)
+        both = [*layout.values(), *cls._scaled(layout).values()]
+        return sum(n_batches * int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in both)
 
     def write(self, k: int, raw: dict[str, np.ndarray], scale: bool = False) -> None:
         """Batch ``k`` of a request; with ``scale``, its maps scaled to [0, 1] here (:func:`scale_maps`)."""

@@ -93,12 +93,12 @@ RECIPES: dict[str, Recipe] = {
         "paper",
         hiem_kwargs={"random_option_end": "steps"},
         door_frames=False,
-        # the h-DQN stage also keeps the proxy stage's proxy frozen (its training call is commented out there)
-        # the HIEM rows start with h-DQN's RMSProp state too, as the authors' restore of every variable did
         methods={
+            # the h-DQN stage also keeps the proxy stage's proxy frozen (its training call is commented out there)
             "h-dqn": {"kwargs": AUTHORS_NO_TERMINATION, "freeze": ("proxy",)},
+            # the HIEM rows start with h-DQN's RMSProp state, as the authors' restore of every variable did,
+            # and those with a head force beta' to 1 only where the sub-goal is gone, as their HIEM code does
             "hiem-term": {"kwargs": AUTHORS_NO_TERMINATION, "init_optimizer": True},
-            # and force beta' to 1 only where the sub-goal is no longer valid, as the authors' HIEM code does
             **{
                 key: {"init_optimizer": True, "kwargs": {"beta_forced": "invalid"}}
                 for key in ("hiem", "hiem-low", "hiem-proxy", "hiem-perception")
