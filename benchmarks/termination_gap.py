@@ -21,12 +21,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from stable_baselines3.common.save_util import load_from_zip_file
 
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
-from hiem_envs.pooling import POOLED_KEYS
 from hiem_sb3 import HIEM, load_pretrained, make_episodes, pretrained_info
 from hiem_sb3.hiem import fused
 from hiem_sb3.hiem.acting import option_summary
+from hiem_sb3.pretrained import plain_observation_space
 
 
 def spy_on_high_level(model: HIEM) -> dict[str, th.Tensor]:
@@ -99,9 +100,8 @@ def main() -> None:
         env = gym.make("ObjectSearch-v0", scene="apartment", resolution=32)
         # a run's model was trained on the vector env's per-pose pooled keys, which only speed pooling
         # up (the same inputs, bit for bit): it plays the plain env, as a shipped agent does
-        saved = HIEM.load(args.model).observation_space
-        assert isinstance(saved, gym.spaces.Dict)
-        plain = gym.spaces.Dict({k: v for k, v in saved.spaces.items() if k not in POOLED_KEYS})
+        saved = load_from_zip_file(args.model, device="cpu")[0]["observation_space"]
+        plain = plain_observation_space(saved)
         model = HIEM.load(args.model, env=env, custom_objects={"observation_space": plain})
     if not isinstance(model, HIEM):
         raise SystemExit(f"{args.model or args.agent} is a {type(model).__name__}, not a HIEM model")

@@ -212,7 +212,9 @@ def _run_label(name: str, kind: str = "") -> str:
     row, _, rest = name.partition("_seed")
     seed, _, tag = rest.partition("_")
     label = f"{row}, seed {seed}"
-    return f"{label}, {kind} ({tag.replace('_', ' ')})" if kind and tag else f"{label}, {kind}" if kind else label
+    if kind:
+        label += f", {kind}" + (f" ({tag.replace('_', ' ')})" if tag else "")
+    return label
 
 
 def draw_paper_budget_progress(path: Path) -> None:

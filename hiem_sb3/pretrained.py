@@ -28,6 +28,18 @@ from hiem_envs.pooling import POOLED_KEYS
 PRETRAINED_DIR = Path(__file__).with_name("pretrained")
 
 
+def plain_observation_space(space: spaces.Space) -> spaces.Space:
+    """``space`` without the vector env's per-pose pooled keys, which only speed pooling up (the inputs
+    are the same, bit for bit): the space of a plain ``gym.make("ObjectSearch-v0")`` env, on which a
+    model trained with them also acts.
+
+    :param space: a model's observation space
+    """
+    if not isinstance(space, spaces.Dict):
+        return space
+    return spaces.Dict({k: v for k, v in space.spaces.items() if k not in POOLED_KEYS})
+
+
 def _algorithms() -> dict[str, type[BaseAlgorithm]]:
     # imported here: hiem_sb3/__init__ imports this module before it is fully set up
     from hiem_sb3.dqn import HindsightDQN
@@ -96,11 +108,7 @@ def save_pretrained(
     # the per-pose pooled keys of the vector env only speed pooling up (the inputs are the same, bit
     # for bit), so the agent is saved with the plain env's space and loads on gym.make(...) too
     space = model.observation_space
-    plain = (
-        spaces.Dict({k: v for k, v in space.spaces.items() if k not in POOLED_KEYS})
-        if isinstance(space, spaces.Dict)
-        else space
-    )
+    plain = plain_observation_space(space)
     try:
         for opt in optimizers:
             opt.state.clear()

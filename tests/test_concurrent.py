@@ -328,11 +328,12 @@ def test_the_concurrent_learner_is_the_serial_loop_acting_one_period_behind_bit_
     monkeypatch.setattr(concurrent, "SCALE_MAPS", scale_maps)
     scaled: list[bool] = []
     write = concurrent._Slot.write
-    monkeypatch.setattr(
-        concurrent._Slot,
-        "write",
-        lambda self, k, raw, scale=False: (scaled.append(scale), write(self, k, raw, scale))[1],
-    )
+
+    def counted_write(self: Any, k: int, raw: dict[str, Any], scale: bool = False) -> None:
+        scaled.append(scale)
+        write(self, k, raw, scale)
+
+    monkeypatch.setattr(concurrent._Slot, "write", counted_write)
     small = {"learning_starts": 50, "train_freq": 4, "batch_size": 16, "target_update_interval": 100, "seed": 0}
     env = make_vec_env(FakeObjectSearchEnv, n_envs=2, seed=0)
     lagged = LaggedHIEM("CnnPolicy", env, policy_kwargs={"net_arch": 32}, **small).learn(600)  # small_model's settings
