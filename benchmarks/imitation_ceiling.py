@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     if "flat" in parts:
         flat_env = make_env(settings, "dqn")  # HIEM's inputs, 4 frames stacked: the DQN row's env
         model = build_model(settings.methods["dqn"], settings, flat_env, seed=args.seed)
-        part = FlatPart(model, flat_env, rollin, n_envs=args.n_envs, epsilon=args.epsilon)
+        part: FlatPart | HierarchyPart = FlatPart(model, flat_env, rollin, n_envs=args.n_envs, epsilon=args.epsilon)
         start = time.perf_counter()
         _, rounds = dagger(part, states=states["flat"], **common)
         train_seconds = time.perf_counter() - start

@@ -70,7 +70,7 @@ def gaps_and_betas(model: HIEM, env: gym.Env, n_episodes: int, epsilon: float) -
         obs, _ = env.reset(options={"target": episode.target, "start_pose": episode.start_pose})
         state, start = None, True
         while True:
-            running = None if state is None else int(state.subgoal[0])
+            running: int | None = None if state is None else int(state.subgoal[0])
             seen.clear()
             action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=False)
             start = False
@@ -100,7 +100,10 @@ def main() -> None:
         env = gym.make("ObjectSearch-v0", scene="apartment", resolution=32)
         # a run's model was trained on the vector env's per-pose pooled keys, which only speed pooling
         # up (the same inputs, bit for bit): it plays the plain env, as a shipped agent does
-        saved = load_from_zip_file(args.model, device="cpu")[0]["observation_space"]
+        data = load_from_zip_file(args.model, device="cpu")[0]
+        if data is None:
+            raise SystemExit(f"{args.model} holds no model data")
+        saved = data["observation_space"]
         plain = plain_observation_space(saved)
         model = HIEM.load(args.model, env=env, custom_objects={"observation_space": plain})
     if not isinstance(model, HIEM):

@@ -279,7 +279,7 @@ def train_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
 PAPER_STAGES = {"proxy": 100_000, "h-dqn": 200_000, "hiem": 300_000}
 
 
-def paper_model(stage: str, learner: str, env: Any) -> BaseAlgorithm:
+def paper_model(stage: str, learner: str, env: Any) -> Any:
     """The reproduction's model of a stage (``--budget paper --recipe paper``), untrained; the
     HIEM stage's proxy frozen as it is when the stage starts from h-DQN."""
     from dataclasses import replace
@@ -385,7 +385,7 @@ class PaperRun:
             row["two_core_frames_per_s"] = self.model.n_envs / max(acting_ms, update_ms * updates_per_step) * 1e3
         else:
             row["two_core_frames_per_s"] = self.model.n_envs / acting_ms * 1e3
-        lengths = [info["l"] for info in self.model.ep_info_buffer]
+        lengths = [info["l"] for info in self.model.ep_info_buffer or ()]
         row["mean_episode_frames"] = float(np.mean(lengths)) if lengths else None
         row["stage_hours"] = PAPER_STAGES[self.stage] * episode_frames / fps / 3600
         return row
@@ -502,15 +502,15 @@ def update_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
     raws = [model.replay_buffer.raw_sample(model.batch_size) for _ in range(16)]
     times: dict[bool, list[float]] = {True: [], False: []}
     for k in range(args.repeats * 4):
-        for by_hand in (True, False) if k % 2 == 0 else (False, True):
-            fused.ENABLED = by_hand
+        for hand in (True, False) if k % 2 == 0 else (False, True):
+            fused.ENABLED = hand
             total = 0.0
             for raw in raws:
                 batch = model.replay_buffer.samples_from_raw(raw)
                 start = time.process_time()
                 model._gradient_steps(iter([batch]))
                 total += time.process_time() - start
-            times[by_hand].append(total / len(raws) * 1e3)
+            times[hand].append(total / len(raws) * 1e3)
     fused.ENABLED = True
     by_hand, before = float(np.median(times[True])), float(np.median(times[False]))
     shapes, reductions = update_products(model, model.replay_buffer.samples_from_raw(raws[0]))
