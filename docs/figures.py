@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 #: Where the figures' result files are read from (and, by default, where the pictures go).
 DATA_DIR = ROOT / "docs"
@@ -234,6 +236,50 @@ def draw_paper_budget_progress(path: Path) -> None:
     plot_curves(rows, path, "evaluation SPL, paper budget (so far)")
 
 
+def _train_options(key: str, *keys: str) -> Callable[[dict[str, Any]], float | None]:
+    """A curve point's training-option statistic ``options.train[key][keys...]`` (None where absent)."""
+
+    def value(point: dict[str, Any]) -> float | None:
+        found: Any = (point.get("options") or {}).get("train") or {}
+        for k in (key, *keys):
+            found = found.get(k) if isinstance(found, dict) else None
+        return None if found is None else float(found)
+
+    return value
+
+
+#: the options figure's panels: title, statistic, y axis end (None: from the values)
+OPTION_PANELS = (
+    ("share of options the termination head ends (training)", _train_options("ends", "head"), 1.0),
+    ("mean option length in steps (training)", _train_options("length_mean"), None),
+    ("Q_l^e's object options that reach their sub-goal (training)", _train_options("extrinsic_success_rate"), 1.0),
+)
+
+
+def draw_paper_budget_options(path: Path) -> None:
+    """How the paper-budget run's options end as it grows: the share the termination head ends, their
+    mean length and how often Q_l^e's options reach their sub-goal, per curve point (the options played
+    since the previous point), for each run that records them.
+
+    :param path: the PNG to write
+    """
+    from hiem_envs.viz import save_png
+    from hiem_sb3.reproduce.report import curve_image
+
+    # every run with option statistics in every band, so that a run keeps its colour from band to band
+    rows = [
+        {"label": _run_label(name), "curve": points}
+        for name, points in _curve_files(PAPER_BUDGET_CURVES.path)
+        if any(value(p) is not None for p in points for _, value, _ in OPTION_PANELS)
+    ]
+    if not rows:
+        raise ValueError(f"{PAPER_BUDGET_CURVES.path} holds no curve with option statistics")
+    images = [curve_image(rows, title, value, top) for title, value, top in OPTION_PANELS]
+    width = max(image.shape[1] for image in images)
+    padded = [np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)), constant_values=255) for im in images]
+    save_png(path, np.vstack(padded))
+
+
 @contextlib.contextmanager
 def _agent_episode() -> Iterator[tuple[Any, Any, Any]]:
     """The shipped agent, its env and its documented episode, the agent's draws seeded and at the authors' epsilon."""
@@ -310,6 +356,13 @@ FIGURES: dict[str, Figure] = {
             "table1_paper_budget_progress.png",
             draw_paper_budget_progress,
             "the paper-budget run's curves as they grow",
+            (PAPER_BUDGET_CURVES,),
+        ),
+        Figure(
+            "table1_paper_budget_options",
+            "table1_paper_budget_options.png",
+            draw_paper_budget_options,
+            "how the paper-budget run's options end as it grows",
             (PAPER_BUDGET_CURVES,),
         ),
         Figure("hiem_apartment_path", "hiem_apartment_path.png", draw_agent_path, "hiem-apartment's path"),

@@ -205,3 +205,39 @@ def test_trajectory_panels_list_the_target_not_every_object(tiny_env):
     # the rest of the legend (start, end, goal cells) stays
     assert [e for e in short.legend if e.kind != "object"] == [e for e in full.legend if e.kind != "object"]
     assert short.legend_box[2] <= full.legend_box[2]
+
+
+def test_the_paper_budget_options_figure_plots_each_statistic_where_it_is_recorded(figures, tmp_path, monkeypatch):
+    monkeypatch.setattr(figures, "DATA_DIR", tmp_path)
+    curves = tmp_path / "table1_paper_budget"
+    curves.mkdir()
+
+    def point(k, options):
+        return {
+            "timesteps": 1_000_000 * (k + 1),
+            "episodes": 10_000 * (k + 1),
+            "wall_s": 60.0 * (k + 1),
+            "spl": 0.1,
+            "success_rate": 0.5,
+            **({"options": options} if options else {}),
+        }
+
+    hiem = {"train": {"ends": {"head": 0.8}, "length_mean": 1.5, "extrinsic_success_rate": 0.25}}
+    hdqn = {"train": {"ends": {"head": 0.0}, "length_mean": 9.0, "extrinsic_success_rate": None}}
+    for name, options in (("hiem", hiem), ("h-dqn", hdqn), ("dqn", None)):
+        lines = [json.dumps(point(k, options)) for k in range(3)]
+        (curves / f"methods_{name}_seed0.jsonl").write_text("\n".join(lines) + "\n")
+    written = figures.main(["--only", "table1_paper_budget_options", "--out", str(tmp_path / "out")])
+    img = check_picture(written[0], min_width=1000, min_height=1500)
+    assert img.shape[0] == 3 * 520  # three statistics, one band each
+    # the first band: the runs sorted by name put h-dqn first (blue), hiem second (orange) at 0.8 of the axis
+    orange = np.all(np.abs(img[:520, 70:630].astype(int) - (14, 127, 255)) < 30, axis=2)  # BGR
+    rows = np.nonzero(orange.any(axis=1))[0]
+    assert rows.size and abs(float(np.median(rows)) - (460 - 410 * 0.8)) < 6
+    # the third band (Q_l^e's reached share) has HIEM alone: no blue in its plot area
+    blue = np.all(np.abs(img[1040 + 50 : 1040 + 460, 70:630].astype(int) - (180, 119, 31)) < 30, axis=2)
+    assert not blue.any()
+    (curves / "methods_hiem_seed0.jsonl").unlink()
+    (curves / "methods_h-dqn_seed0.jsonl").unlink()
+    with pytest.raises(ValueError, match="no curve with option statistics"):
+        figures.main(["--only", "table1_paper_budget_options", "--out", str(tmp_path / "out")])

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -223,15 +223,38 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "eva
     """
     from hiem_envs.viz import save_png
 
+    save_png(path, curve_image(results, title))
+
+
+def _point_value(point: dict[str, Any], value: str | Callable[[dict[str, Any]], float | None]) -> float | None:
+    return point.get(value) if isinstance(value, str) else value(point)
+
+
+def curve_image(
+    results: Sequence[dict[str, Any]],
+    title: str,
+    value: str | Callable[[dict[str, Any]], float | None] = "spl",
+    top: float | None = None,
+) -> np.ndarray:
+    """One statistic of each row's learning curve against training frames and against training
+    wall time, side by side, one line per row with a curve (an RGB image; :func:`plot_curves` saves SPL's).
+
+    :param results: the rows (``label`` and ``curve``: points with ``timesteps`` and ``wall_s``)
+    :param title: the y axis' title
+    :param value: the statistic: a key of the points, or a function of a point (None: no value there)
+    :param top: the y axis' end (None: SPL's rule for "spl", the next round number above the largest value else)
+    """
     font = cv2.FONT_HERSHEY_SIMPLEX
     learned = [r for r in results if r["curve"]]
     label_width = max([cv2.getTextSize(r["label"], font, 0.5, 1)[0][0] for r in learned] + [100])
-    panel_w, height, left, top, bottom = 560, 520, 70, 50, 60
+    panel_w, height, left, top_px, bottom = 560, 520, 70, 50, 60
     width = 2 * (left + panel_w) + 40 + 33 + label_width + 20  # the legend right of the panels
     img = np.full((height, width, 3), 255, dtype=np.uint8)
-    # the SPL axis ends at the next 0.1 above the best point (SPL 1 would squash low curves flat)
-    best = max([c["spl"] or 0.0 for r in learned for c in r["curve"]] + [0])
-    top_spl = min(1.0, max(0.2, math.ceil(10 * best) / 10))
+    values = [v for r in learned for c in r["curve"] if (v := _point_value(c, value)) is not None]
+    if top is None and value == "spl":
+        # the SPL axis ends at the next 0.1 above the best point (SPL 1 would squash low curves flat)
+        top = min(1.0, max(0.2, math.ceil(10 * max([*values, 0])) / 10))
+    y_top = top if top is not None else _nice_max(max([*values, 0]))
     max_wall = max([c["wall_s"] or 0.0 for r in learned for c in r["curve"]] + [1.0])
     # seconds up to 10 minutes, minutes up to 3 hours, then hours (a paper-budget run takes days)
     unit, scale = ("h", 3600.0) if max_wall >= 3 * 3600 else ("min", 60.0) if max_wall >= 600 else ("s", 1.0)
@@ -242,16 +265,17 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "eva
     for p, (x_key, x_title, x_scale, xs) in enumerate(panels):
         x_max = _nice_max(max([x / x_scale for x in xs] + [1e-9]))
         x0 = left + p * (left + panel_w)
-        x1, y0, y1 = x0 + panel_w, height - bottom, top
+        x1, y0, y1 = x0 + panel_w, height - bottom, top_px
 
-        def px(x: float, spl: float, x0: int = x0, x1: int = x1, x_max: float = x_max) -> tuple[int, int]:
-            return int(x0 + (x1 - x0) * x / x_max), int(height - bottom + (top - height + bottom) * spl / top_spl)
+        def px(x: float, y: float, x0: int = x0, x1: int = x1, x_max: float = x_max) -> tuple[int, int]:
+            return int(x0 + (x1 - x0) * x / x_max), int(height - bottom + (top_px - height + bottom) * y / y_top)
 
         cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
         for i in range(6):
-            spl = top_spl * i / 5
-            cv2.line(img, px(0, spl), px(x_max, spl), (225, 225, 225), 1)
-            cv2.putText(img, f"{spl:.2f}", (x0 - 45, px(0, spl)[1] + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            y = y_top * i / 5
+            cv2.line(img, px(0, y), px(x_max, y), (225, 225, 225), 1)
+            tick = f"{y:.2f}" if y_top <= 5 else f"{y:g}"
+            cv2.putText(img, tick, (x0 - 45, px(0, y)[1] + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
             x = x_max * i / 5
             text = _axis_label(x)
             tw = cv2.getTextSize(text, font, 0.45, 1)[0][0]
@@ -261,7 +285,9 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "eva
         cv2.putText(img, title, (x0 - 45, 30), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
         for i, r in enumerate(learned):
             color = _COLORS[i % len(_COLORS)]
-            points = [px((c[x_key] or 0.0) / x_scale, c["spl"] or 0.0) for c in r["curve"]]
+            points = [
+                px((c[x_key] or 0.0) / x_scale, v) for c in r["curve"] if (v := _point_value(c, value)) is not None
+            ]
             for a, b in itertools.pairwise(points):
                 cv2.line(img, a, b, color, 2, cv2.LINE_AA)
             for q in points:
@@ -269,10 +295,10 @@ def plot_curves(results: Sequence[dict[str, Any]], path: Path, title: str = "eva
     legend_x = 2 * (left + panel_w) + 40
     for i, r in enumerate(learned):
         color = _COLORS[i % len(_COLORS)]
-        y = top + 10 + 24 * i
-        cv2.line(img, (legend_x, y), (legend_x + 25, y), color, 3)
-        cv2.putText(img, r["label"], (legend_x + 33, y + 5), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    save_png(path, img)
+        y_px = top_px + 10 + 24 * i
+        cv2.line(img, (legend_x, y_px), (legend_x + 25, y_px), color, 3)
+        cv2.putText(img, r["label"], (legend_x + 33, y_px + 5), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
 
 
 def plot_trajectories(results: Sequence[dict[str, Any]], settings: Settings, path: Path) -> bool:
