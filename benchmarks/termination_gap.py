@@ -108,9 +108,10 @@ def main() -> None:
         model = HIEM.load(args.model, env=env, custom_objects={"observation_space": plain})
     if not isinstance(model, HIEM):
         raise SystemExit(f"{args.model or args.agent} is a {type(model).__name__}, not a HIEM model")
-    counted = model._eval_options.ends.copy()
+    counts = model._eval_options
+    ends, head = counts.snapshot()
     gaps, betas = gaps_and_betas(model, env, args.episodes, args.epsilon)
-    options = option_summary(model._eval_options.ends - counted)
+    options = option_summary(counts.ends - ends, counts.head - head)
     xi = float(model.termination_margin)
     within = gaps <= xi
     print(

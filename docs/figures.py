@@ -253,13 +253,20 @@ OPTION_PANELS = (
     ("share of options the termination head ends (training)", _train_options("ends", "head"), 1.0),
     ("mean option length in steps (training)", _train_options("length_mean"), None),
     ("Q_l^e's object options that reach their sub-goal (training)", _train_options("extrinsic_success_rate"), 1.0),
+    (
+        "mean beta where the running sub-goal is the best valid one (training)",
+        _train_options("head_decisions", "beta_keep"),
+        1.0,
+    ),
+    ("mean beta where another sub-goal is better (training)", _train_options("head_decisions", "beta_switch"), 1.0),
 )
 
 
 def draw_paper_budget_options(path: Path) -> None:
     """How the paper-budget run's options end as it grows: the share the termination head ends, their
-    mean length and how often Q_l^e's options reach their sub-goal, per curve point (the options played
-    since the previous point), for each run that records them.
+    mean length, how often Q_l^e's options reach their sub-goal and the head's mean beta where the
+    running sub-goal is best and where it is not, per curve point (the options played since the
+    previous point), for each run that records them.
 
     :param path: the PNG to write
     """

@@ -222,14 +222,22 @@ def test_the_paper_budget_options_figure_plots_each_statistic_where_it_is_record
             **({"options": options} if options else {}),
         }
 
-    hiem = {"train": {"ends": {"head": 0.8}, "length_mean": 1.5, "extrinsic_success_rate": 0.25}}
+    decisions = {"beta_keep": 0.3, "beta_switch": 0.6}
+    hiem = {
+        "train": {
+            "ends": {"head": 0.8},
+            "length_mean": 1.5,
+            "extrinsic_success_rate": 0.25,
+            "head_decisions": decisions,
+        }
+    }
     hdqn = {"train": {"ends": {"head": 0.0}, "length_mean": 9.0, "extrinsic_success_rate": None}}
     for name, options in (("hiem", hiem), ("h-dqn", hdqn), ("dqn", None)):
         lines = [json.dumps(point(k, options)) for k in range(3)]
         (curves / f"methods_{name}_seed0.jsonl").write_text("\n".join(lines) + "\n")
     written = figures.main(["--only", "table1_paper_budget_options", "--out", str(tmp_path / "out")])
     img = check_picture(written[0], min_width=1000, min_height=1500)
-    assert img.shape[0] == 3 * 520  # three statistics, one band each
+    assert img.shape[0] == 5 * 520  # five statistics, one band each
     # the first band: the runs sorted by name put h-dqn first (blue), hiem second (orange) at 0.8 of the axis
     orange = np.all(np.abs(img[:520, 70:630].astype(int) - (14, 127, 255)) < 30, axis=2)  # BGR
     rows = np.nonzero(orange.any(axis=1))[0]

@@ -110,6 +110,28 @@ def test_a_head_end_records_whether_the_high_level_chose_the_same_sub_goal_again
     assert option_summary(old.ends)["ends"] == summary["ends"] and option_summary(old.ends)["head_same_share"] == 0.0
 
 
+@pytest.mark.parametrize("best", [True, False], ids=["running sub-goal best", "another better"])
+@pytest.mark.parametrize("head_bias", [50.0, -50.0], ids=["head fires", "head silent"])
+def test_the_head_decisions_are_counted_apart_where_the_running_sub_goal_is_best_and_not(
+    best: bool, head_bias: float
+) -> None:
+    model = small_model()
+    sofa = model.subgoal_label_ids.index(SOFA)
+    counts, _ = forced_situation(model, head_bias=head_bias, favoured=sofa if best else model.random_subgoal)
+    # env 4 alone: the others' options ended on their own (or their episode did), unasked
+    beta = 1.0 if head_bias > 0 else 0.0
+    decisions = option_summary(counts.ends, counts.head)["head_decisions"]
+    assert decisions["states"] == 1 and decisions["keep_share"] == (1.0 if best else 0.0)
+    assert decisions["beta_keep" if best else "beta_switch"] == pytest.approx(beta, abs=1e-6)
+    assert decisions["beta_switch" if best else "beta_keep"] is None
+    # a window: the difference of two snapshots counts what happened between them
+    ends, head = counts.snapshot()
+    assert option_summary(counts.ends - ends, counts.head - head)["head_decisions"]["states"] == 0
+    copy = OptionCounts()
+    copy.set_state(counts.state())
+    np.testing.assert_array_equal(copy.head, counts.head)
+
+
 def test_a_silent_head_leaves_its_option_running_and_the_proxy_steps_are_not_extrinsic() -> None:
     model = small_model()
     counts, after = forced_situation(model, head_bias=-50.0, alpha=1.0)
@@ -145,13 +167,18 @@ def test_training_counts_every_option_the_rollout_log_does_and_predict_counts_ap
     assert all(v >= 0 for v in missing.values())
     assert sum(missing.values()) == int(model._episode_starts.sum())
     assert model._options.ends[R["episode"]].sum() > 0  # episodes did end while options ran
-    training = model._options.ends.copy()
+    # the head decides at the steps where an option runs on unforced: at most one per env step, and
+    # at least once per option it ended
+    decided = model._options.head[:, 0].sum()
+    assert model._options.ends[R["head"]].sum() <= decided <= 450
+    training, training_head = model._options.ends.copy(), model._options.head.copy()
     obs, state = env.reset(), None
     for _ in range(60):
         actions, state = model.predict(obs, state)
         obs, *_ = env.step(actions)
     np.testing.assert_array_equal(model._options.ends, training)
-    assert model._eval_options.ends.sum() > 0
+    np.testing.assert_array_equal(model._options.head, training_head)
+    assert model._eval_options.ends.sum() > 0 and model._eval_options.head[:, 0].sum() > 0
 
 
 def test_curve_points_and_the_result_carry_the_option_statistics(tmp_path: Path) -> None:
@@ -175,6 +202,7 @@ def test_curve_points_and_the_result_carry_the_option_statistics(tmp_path: Path)
         assert evaluation["n_options"] >= 3 and round(evaluation["ends"]["episode"] * evaluation["n_options"]) == 3
         assert evaluation["kinds"]["proxy"] + evaluation["kinds"]["random"] == pytest.approx(1.0)  # h-DQN: alpha 1
         assert training["n_options"] > 0 and sum(training["ends"].values()) == pytest.approx(1.0)
+        assert training["head_decisions"]["states"] == 0  # no termination head in the proxy stage
     # the windows add up to the whole training's counts up to the last point
     total = result["hierarchy"]["options"]["n_options"]
     assert sum(p["options"]["train"]["n_options"] for p in points) <= total
@@ -230,9 +258,10 @@ def test_a_checkpoint_from_before_the_same_sub_goal_row_resumes(
         state = pickle.load(f)
     options = state["extra"]["options"]
     assert options["at_last_point"] is not None and len(state["extra"]["curve"]) >= 1
-    # the layout before: one row per end reason
+    # the layout before: one row per end reason, and no head decisions
     options["counts"]["ends"] = _head_ends_merged(options["counts"]["ends"])
     options["at_last_point"] = _head_ends_merged(options["at_last_point"])
+    del options["counts"]["head"], options["head_at_last_point"]
     with open(checkpoint / "state.pkl", "wb") as f:
         pickle.dump(state, f)
 

@@ -87,6 +87,10 @@ class OptionCounts:
         #: (n,) bool or None: envs whose options are counted (None: all), e.g. an evaluation's
         #: envs still playing the episodes it keeps
         self.active: np.ndarray | None = None
+        #: (2, 2) float64: the states where the termination head decided whether a running option
+        #: ends, and the sum of its beta there; row 0 where the running sub-goal's Q_h is within the
+        #: termination margin of the best valid one's ("keep" states), row 1 where it is not
+        self.head = np.zeros((2, 2), dtype=np.float64)
 
     def fit(self, n_envs: int) -> None:
         """Make room for ``n_envs`` running options (the counts of the running ones start afresh).
@@ -122,6 +126,20 @@ class OptionCounts:
         kind[subgoal[rows] == random_subgoal] = _RANDOM
         np.add.at(self.ends, (reasons, kind, np.minimum(length, MAX_COUNTED_LENGTH)), 1)
 
+    def add_head(self, rows: np.ndarray, keep: np.ndarray, beta: np.ndarray) -> None:
+        """Count the termination head's decisions at ``rows`` (env indices).
+
+        :param rows: envs where the head decided whether the running option ends
+        :param keep: per env, whether the running sub-goal was within the margin of the best valid one
+        :param beta: per env, the head's termination probability for the running sub-goal
+        """
+        active = self.active
+        if active is not None and active.shape[0] == self.extrinsic.shape[0]:
+            rows = rows[active[rows]]
+        switch = ~keep[rows]
+        np.add.at(self.head, (switch.astype(np.int64), 0), 1.0)
+        np.add.at(self.head, (switch.astype(np.int64), 1), beta[rows].astype(np.float64))
+
     def end_episodes(self, state: HIEMState, rows: np.ndarray, random_subgoal: int) -> None:
         """Count the options running in ``state`` at ``rows`` as ended with their episode (for the
         last episodes of an evaluation: no later step sees them end).
@@ -138,7 +156,12 @@ class OptionCounts:
 
     def state(self) -> dict[str, np.ndarray]:
         """Copies of the counts and the running options' Q_l^e steps (for a checkpoint)."""
-        return {"ends": self.ends.copy(), "extrinsic": self.extrinsic.copy()}
+        return {"ends": self.ends.copy(), "extrinsic": self.extrinsic.copy(), "head": self.head.copy()}
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of :attr:`ends` and :attr:`head`: :func:`option_summary` of the difference of two sums
+        up the options between them."""
+        return self.ends.copy(), self.head.copy()
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore :meth:`state`.
@@ -147,6 +170,8 @@ class OptionCounts:
         """
         self.ends = upgrade_ends(state["ends"])
         self.extrinsic = np.array(state["extrinsic"], dtype=np.int64)
+        # a checkpoint from before the head's counts has none
+        self.head = np.array(state.get("head", np.zeros((2, 2))), dtype=np.float64)
         self.active = None
 
 
@@ -162,7 +187,7 @@ def _median(by_length: np.ndarray) -> float:
     return (float(low) + float(high)) / 2
 
 
-def option_summary(ends: np.ndarray) -> dict[str, Any]:
+def option_summary(ends: np.ndarray, head: np.ndarray | None = None) -> dict[str, Any]:
     """The options of a window (:attr:`OptionCounts.ends`, or the difference of two copies) summed up.
 
     Keys: ``n_options``; ``length_mean``, ``length_median`` (atomic actions), ``length1_share``
@@ -176,13 +201,19 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
     options driven by Q_l^e (every step), by the proxy (every step); ``extrinsic_ends``: how
     Q_l^e's object options ended (None without any). An option the episode cut counts as not
     reached, as in the imitation ceilings' "object options reached". Shares of nothing are None.
+    With ``head``, ``head_decisions`` sums up the termination head's decisions: ``states`` where it
+    decided, ``keep_share`` of them where the running sub-goal was within the margin of the best
+    valid one, and the mean beta there (``beta_keep``) and elsewhere (``beta_switch``): a head that
+    tells the two apart has the first low and the second high.
 
     :param ends: ``(reasons, kinds, lengths)`` counts
+    :param head: :attr:`OptionCounts.head` over the same window (None: no ``head_decisions``)
     """
     ends = np.asarray(ends, dtype=np.int64)
     n = int(ends.sum())
+    decisions = {} if head is None else {"head_decisions": head_summary(head)}
     if not n:
-        return {"n_options": 0}
+        return {"n_options": 0, **decisions}
     ends = upgrade_ends(ends)
     same = ends[_HEAD_SAME].sum()
     ends = _head_ends_merged(ends)
@@ -209,6 +240,22 @@ def option_summary(ends: np.ndarray) -> dict[str, Any]:
             if n_extrinsic
             else None
         ),
+        **decisions,
+    }
+
+
+def head_summary(head: np.ndarray) -> dict[str, float | None]:
+    """:func:`option_summary`'s ``head_decisions`` of :attr:`OptionCounts.head` counts.
+
+    :param head: ``(2, 2)``: states and beta sums, where the running option was best (row 0) and not
+    """
+    head = np.asarray(head, dtype=np.float64)
+    states = float(head[:, 0].sum())
+    return {
+        "states": states,
+        "keep_share": head[0, 0] / states if states else None,
+        "beta_keep": head[0, 1] / head[0, 0] if head[0, 0] else None,
+        "beta_switch": head[1, 1] / head[1, 0] if head[1, 0] else None,
     }
 
 
@@ -328,6 +375,8 @@ class OptionHierarchy:
     :param max_option_steps: atomic actions after which an option ends
     :param exclude_reached: sub-goals reached in the current frame are not valid choices
     :param use_termination: the termination head may end options
+    :param head_margin: how close to the best valid sub-goal's Q_h a running one counts as best, in
+        the head's counts (:attr:`OptionCounts.head`; the termination loss's margin)
     """
 
     policy: HIEMPolicy
@@ -342,6 +391,7 @@ class OptionHierarchy:
     exclude_reached: bool
     use_termination: bool
     maps: ReducedMaps | None = None
+    head_margin: float = 0.005
 
     @property
     def by_hand(self) -> bool:
@@ -469,6 +519,8 @@ class OptionHierarchy:
             if self.use_termination:
                 beta_sg = beta[th.arange(n), th.as_tensor(np.maximum(subgoal, 0))].cpu().numpy()
                 fire = beta_sg > 0.5 if deterministic else np.random.rand(n) < beta_sg
+                if counts is not None:
+                    self._count_head(counts, q_high, valid, subgoal, beta_sg, running & ~forced)
                 ended |= running & ~forced & fire
             if record is not None:
                 for i in np.flatnonzero(ended):
@@ -494,6 +546,25 @@ class OptionHierarchy:
         option_steps += 1
         state.episode_steps[:] += 1
         return actions, state, valid
+
+    def _count_head(
+        self,
+        counts: OptionCounts,
+        q_high: th.Tensor,
+        valid: np.ndarray,
+        subgoal: np.ndarray,
+        beta: np.ndarray,
+        decides: np.ndarray,
+    ) -> None:
+        """Count the head's decisions where it ``decides`` (:meth:`OptionCounts.add_head`)."""
+        rows = np.flatnonzero(decides)
+        if not rows.size:
+            return
+        q = q_high.detach().cpu().numpy()
+        best = np.where(valid, q, -np.inf).max(axis=1)
+        keep = np.zeros(len(subgoal), dtype=bool)
+        keep[rows] = best[rows] - q[rows, subgoal[rows]] <= self.head_margin
+        counts.add_head(rows, keep, beta)
 
     def _count_ends(
         self,

@@ -543,6 +543,7 @@ class HIEM(ObjectSearchOffPolicyAlgorithm):
             exclude_reached=self.exclude_reached,
             use_termination=self.use_termination,
             maps=maps,
+            head_margin=self.termination_margin + self.deliberation_cost,
         )
 
     def _valid_mask(self, visible: np.ndarray, shares: np.ndarray) -> np.ndarray:

@@ -92,7 +92,7 @@ def evaluate_batch(
     base, n = base_vec_env(venv), venv.num_envs
     records: list[EpisodeRecord] = []
     counts: OptionCounts | None = getattr(model, "_eval_options", None)  # where HIEM's predict counts options
-    counted = None if counts is None else counts.ends.copy()
+    counted = None if counts is None else counts.snapshot()
     with exploration(model, exploration_rate), evaluation_alpha(model):
         for lo in range(0, len(episodes), n):
             chunk = list(episodes[lo : lo + n])
@@ -131,7 +131,7 @@ def evaluate_batch(
             records.extend(r for r in ended if r is not None)
     metrics = summarize(records)
     if counts is not None and counted is not None:
-        metrics["options"] = option_summary(counts.ends - counted)
+        metrics["options"] = option_summary(counts.ends - counted[0], counts.head - counted[1])
     return metrics
 
 
@@ -216,7 +216,8 @@ class CurveCallback(ObjectSearchEvalCallback):
         self.eval_wall = 0.0
         self.curve: list[dict[str, Any]] = []
         self.curve_path = Path(log_path) / CURVE_FILE
-        self._train_options: np.ndarray | None = None  # the training options' counts at the last point
+        # the training options' counts at the last point (OptionCounts.snapshot)
+        self._train_options: tuple[np.ndarray, np.ndarray] | None = None
         self._write_curve_file()
 
     def _write_curve_file(self) -> None:
@@ -240,8 +241,12 @@ class CurveCallback(ObjectSearchEvalCallback):
         counts = _option_counts(self.model)
         options = None
         if counts is not None:
-            at_last_point = None if self._train_options is None else self._train_options.copy()
-            options = {"counts": counts.state(), "at_last_point": at_last_point}
+            last = self._train_options
+            options = {
+                "counts": counts.state(),
+                "at_last_point": None if last is None else last[0].copy(),
+                "head_at_last_point": None if last is None else last[1].copy(),
+            }
         return {
             "curve": self.curve,
             "n_episodes": self.n_episodes,
@@ -265,10 +270,18 @@ class CurveCallback(ObjectSearchEvalCallback):
         if options is not None and counts is not None:
             counts.set_state(options["counts"])
             at_last_point = options["at_last_point"]
-            self._train_options = None if at_last_point is None else upgrade_ends(at_last_point)
+            # a checkpoint from before the head's counts (OptionCounts.head) has none: they start at zero
+            head = options.get("head_at_last_point")
+            head = np.zeros((2, 2)) if head is None else np.asarray(head, dtype=np.float64)
+            self._train_options = None if at_last_point is None else (upgrade_ends(at_last_point), head)
         self._write_curve_file()
         init: dict[str, Any] | None = state["init"]
         return init
+
+    def _since(self, counts: OptionCounts) -> tuple[np.ndarray, np.ndarray]:
+        """The training options' counts since the last point."""
+        assert self._train_options is not None
+        return counts.ends - self._train_options[0], counts.head - self._train_options[1]
 
     def _on_step(self) -> bool:
         dones = self.locals.get("dones")
@@ -299,9 +312,9 @@ class CurveCallback(ObjectSearchEvalCallback):
         }
         counts = _option_counts(self.model)
         if counts is not None:
-            since = counts.ends if self._train_options is None else counts.ends - self._train_options
-            point["options"] = {"eval": metrics.get("options"), "train": option_summary(since)}
-            self._train_options = counts.ends.copy()
+            ends, head = (counts.ends, counts.head) if self._train_options is None else self._since(counts)
+            point["options"] = {"eval": metrics.get("options"), "train": option_summary(ends, head)}
+            self._train_options = counts.snapshot()
         self.curve.append(point)
         with open(self.curve_path, "a") as f:
             f.write(json.dumps(_clean(point)) + "\n")
