@@ -24,7 +24,9 @@ the oracles' random parts. With ``--model hdqn.zip`` (a trained HIEM of any vari
 sub-goal space and option rules): oracle high over oracle low, over its learned proxy and over its
 learned Q_l^e (where it trained them), its learned high over the oracle low, and the model itself
 (alpha 0 where its alpha is scheduled, as ``hiem-reproduce`` evaluates; with how its options
-ended: length-1 share, head and cap ends, Q_l^e's object options reached).
+ended: length-1 share, head and cap ends, Q_l^e's object options reached, the head's mean beta
+where the running sub-goal is best and where it is not); a model with a termination head also
+with the head silenced (its options ending only reached, lost or capped): does the head help?
 
 With ``--run-folder OUT`` (a ``hiem-reproduce --out`` folder, finished or still running) the same
 for the trained parts of each stage in ``--methods`` (default ``proxy,h-dqn,hiem``), seed
@@ -44,9 +46,11 @@ Run:  python benchmarks/oracle_decomposition.py [--rows default,authors] [--seed
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -94,7 +98,7 @@ def evaluated(policy: Any, env: gym.Env, episodes: list[Any], epsilon: float) ->
     with alpha 0 where its alpha is scheduled.
     """
     counts = getattr(policy, "_eval_options", None)
-    before = None if counts is None else counts.ends.copy()
+    before = None if counts is None else counts.snapshot()
     with evaluation_alpha(policy):
         result = evaluate(policy, env, episodes=episodes, deterministic=False, exploration_rate=epsilon)
     stats = policy.stats() if hasattr(policy, "stats") else {}
@@ -102,7 +106,7 @@ def evaluated(policy: Any, env: gym.Env, episodes: list[Any], epsilon: float) ->
         objects = [r for k, r in zip(policy.choices, policy.option_reached, strict=False) if k != policy.random_subgoal]
         stats["object_reached"] = float(np.mean(objects)) if objects else float("nan")
     if counts is not None and before is not None:
-        stats.update(model_option_stats(option_summary(counts.ends - before)))
+        stats.update(model_option_stats(option_summary(counts.ends - before[0], counts.head - before[1])))
     return {"success_rate": result["success_rate"], "spl": result["spl"], "avg_steps": result["avg_steps"], **stats}
 
 
@@ -115,6 +119,7 @@ def model_option_stats(summary: dict[str, Any]) -> dict[str, float]:
 
     ends = summary.get("ends") or {}
     kinds = summary.get("kinds") or {}
+    decisions = summary.get("head_decisions") or {}
     return {
         "option_length": number(summary.get("length_mean")),
         "intrinsic_success": number(summary.get("success_rate")),
@@ -124,6 +129,8 @@ def model_option_stats(summary: dict[str, Any]) -> dict[str, float]:
         "head_share": number(ends.get("head")),
         "cap_share": number(ends.get("cap")),
         "extrinsic_reached": number(summary.get("extrinsic_success_rate")),
+        "beta_keep": number(decisions.get("beta_keep")),
+        "beta_switch": number(decisions.get("beta_switch")),
     }
 
 
@@ -158,7 +165,26 @@ def model_rows(model: Any, env: gym.Env, episodes: list[Any], epsilon: float, se
     start = time.perf_counter()
     run = evaluated(model, env, episodes, epsilon)
     rows.append(mean_row(f"{name}: the model itself", [run], time.perf_counter() - start))
+    if model.use_termination:
+        # does the trained head help? the same model with its options ending only on their own
+        start = time.perf_counter()
+        with head_silenced(model):
+            run = evaluated(model, env, episodes, epsilon)
+        rows.append(mean_row(f"{name}: the model, head silenced", [run], time.perf_counter() - start))
     return rows
+
+
+@contextlib.contextmanager
+def head_silenced(model: Any) -> Iterator[None]:
+    """``model`` acting without its termination head (options end reached, lost or capped), then restored.
+
+    :param model: a HIEM with a termination head
+    """
+    model.use_termination = False
+    try:
+        yield
+    finally:
+        model.use_termination = True
 
 
 def stage_model(folder: Path, key: str, seed: int) -> Path | None:

@@ -269,3 +269,32 @@ def test_a_checkpoint_from_before_the_same_sub_goal_row_resumes(
     later = [p for p in result["curve"] if p["timesteps"] > state["num_timesteps"]]
     assert later and all(p["options"]["train"]["n_options"] > 0 for p in later)
     assert result["hierarchy"]["options"]["n_options"] >= sum(p["options"]["train"]["n_options"] for p in later)
+
+
+def test_the_decomposition_silences_the_head_for_its_extra_row_and_restores_it() -> None:
+    spec = importlib.util.spec_from_file_location("oracle_decomposition", BENCHMARK)
+    assert spec is not None and spec.loader is not None
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+    env = make_vec_env(FakeObjectSearchEnv, n_envs=3, seed=1)
+    model = small_model(env, learning_starts=20)
+    with th.no_grad():
+        model.policy.high.term_head.bias.fill_(50.0)  # a head that ends every option it may
+
+    def play() -> dict:
+        ends, head = model._eval_options.snapshot()
+        obs, state = env.reset(), None
+        for _ in range(40):
+            actions, state = model.predict(obs, state)
+            obs, *_ = env.step(actions)
+        return option_summary(model._eval_options.ends - ends, model._eval_options.head - head)
+
+    with benchmark.head_silenced(model):
+        silenced = play()
+    assert silenced["n_options"] > 0 and silenced["ends"]["head"] == 0.0
+    assert silenced["head_decisions"]["states"] == 0
+    assert model.use_termination
+    assert play()["ends"]["head"] > 0.5
+    with pytest.raises(RuntimeError), benchmark.head_silenced(model):
+        raise RuntimeError("an evaluation failed")
+    assert model.use_termination
