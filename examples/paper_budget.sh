@@ -7,6 +7,8 @@
 #   bash examples/paper_budget.sh --publish     # copy the curves and results into docs/ (to commit as it grows)
 #   bash examples/paper_budget.sh --pack        # --publish, and pack the run's state into $STATE (to commit)
 #   bash examples/paper_budget.sh --unpack      # only the unpacking that starting the run does (below)
+#   pkill -TERM -f "hiem-reproduce --budget paper"   # pause it (a background job ignores Ctrl-C's SIGINT); start
+#                                                    # it again to resume from its last checkpoint (every 1M frames)
 #
 # A session's machine may be new, with an empty run folder: when $OUT holds no run yet and $STATE exists, the
 # run starts by unpacking it, so the same command resumes on any machine from the last packed checkpoint. The
