@@ -70,7 +70,6 @@ from hiem_sb3.common.subgoals import (
     default_intrinsic_thresholds,
     default_subgoal_label_ids,
 )
-from hiem_sb3.hiem.acting import option_summary
 from hiem_sb3.privileged.oracles import DecomposedPolicy
 from hiem_sb3.reproduce.runner import evaluation_alpha
 
@@ -106,7 +105,7 @@ def evaluated(policy: Any, env: gym.Env, episodes: list[Any], epsilon: float) ->
         objects = [r for k, r in zip(policy.choices, policy.option_reached, strict=False) if k != policy.random_subgoal]
         stats["object_reached"] = float(np.mean(objects)) if objects else float("nan")
     if counts is not None and before is not None:
-        stats.update(model_option_stats(option_summary(counts.ends - before[0], counts.head - before[1])))
+        stats.update(model_option_stats(counts.summary(since=before)))
     return {"success_rate": result["success_rate"], "spl": result["spl"], "avg_steps": result["avg_steps"], **stats}
 
 
@@ -180,11 +179,11 @@ def head_silenced(model: Any) -> Iterator[None]:
 
     :param model: a HIEM with a termination head
     """
-    model.use_termination = False
+    used, model.use_termination = model.use_termination, False
     try:
         yield
     finally:
-        model.use_termination = True
+        model.use_termination = used
 
 
 def stage_model(folder: Path, key: str, seed: int) -> Path | None:

@@ -26,7 +26,6 @@ from stable_baselines3.common.save_util import load_from_zip_file
 import hiem_envs  # noqa: F401  (registers ObjectSearch-v0)
 from hiem_sb3 import HIEM, load_pretrained, make_episodes, pretrained_info
 from hiem_sb3.hiem import fused
-from hiem_sb3.hiem.acting import option_summary
 from hiem_sb3.pretrained import plain_observation_space
 
 
@@ -108,10 +107,9 @@ def main() -> None:
         model = HIEM.load(args.model, env=env, custom_objects={"observation_space": plain})
     if not isinstance(model, HIEM):
         raise SystemExit(f"{args.model or args.agent} is a {type(model).__name__}, not a HIEM model")
-    counts = model._eval_options
-    ends, head = counts.snapshot()
+    before = model._eval_options.snapshot()
     gaps, betas = gaps_and_betas(model, env, args.episodes, args.epsilon)
-    options = option_summary(counts.ends - ends, counts.head - head)
+    options = model._eval_options.summary(since=before)
     xi = float(model.termination_margin)
     within = gaps <= xi
     print(

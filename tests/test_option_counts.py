@@ -127,6 +127,8 @@ def test_the_head_decisions_are_counted_apart_where_the_running_sub_goal_is_best
     # a window: the difference of two snapshots counts what happened between them
     ends, head = counts.snapshot()
     assert option_summary(counts.ends - ends, counts.head - head)["head_decisions"]["states"] == 0
+    assert counts.summary(since=(ends, head))["head_decisions"]["states"] == 0
+    assert counts.summary()["head_decisions"] == decisions
     copy = OptionCounts()
     copy.set_state(counts.state())
     np.testing.assert_array_equal(copy.head, counts.head)

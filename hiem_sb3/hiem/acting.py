@@ -113,11 +113,10 @@ class OptionCounts:
         :param random_subgoal: index of the "random" sub-goal
         """
         reasons = np.asarray(reason, dtype=np.int64)
-        active = self.active
-        if active is not None and active.shape[0] == self.extrinsic.shape[0]:
-            keep = active[rows]
-            rows = rows[keep]
-            reasons = reasons if reasons.ndim == 0 else reasons[keep]
+        counted = self._counted(rows)
+        if counted is not None:
+            rows = rows[counted]
+            reasons = reasons if reasons.ndim == 0 else reasons[counted]
         if not rows.size:
             return
         length, extrinsic = steps[rows], self.extrinsic[rows]
@@ -126,19 +125,23 @@ class OptionCounts:
         kind[subgoal[rows] == random_subgoal] = _RANDOM
         np.add.at(self.ends, (reasons, kind, np.minimum(length, MAX_COUNTED_LENGTH)), 1)
 
+    def _counted(self, rows: np.ndarray) -> np.ndarray | None:
+        """Which of ``rows`` (env indices) are counted under :attr:`active` (None: all of them)."""
+        active = self.active
+        return active[rows] if active is not None and active.shape[0] == self.extrinsic.shape[0] else None
+
     def add_head(self, rows: np.ndarray, keep: np.ndarray, beta: np.ndarray) -> None:
         """Count the termination head's decisions at ``rows`` (env indices).
 
         :param rows: envs where the head decided whether the running option ends
-        :param keep: per env, whether the running sub-goal was within the margin of the best valid one
-        :param beta: per env, the head's termination probability for the running sub-goal
+        :param keep: per row, whether the running sub-goal was within the margin of the best valid one
+        :param beta: per row, the head's termination probability for the running sub-goal
         """
-        active = self.active
-        if active is not None and active.shape[0] == self.extrinsic.shape[0]:
-            rows = rows[active[rows]]
-        switch = ~keep[rows]
-        np.add.at(self.head, (switch.astype(np.int64), 0), 1.0)
-        np.add.at(self.head, (switch.astype(np.int64), 1), beta[rows].astype(np.float64))
+        counted = self._counted(rows)
+        if counted is not None:
+            keep, beta = keep[counted], beta[counted]
+        # row 0 the keep states, row 1 the others; columns: one state, its beta
+        np.add.at(self.head, (~keep).astype(np.int64), np.column_stack([np.ones(len(keep)), beta]))
 
     def end_episodes(self, state: HIEMState, rows: np.ndarray, random_subgoal: int) -> None:
         """Count the options running in ``state`` at ``rows`` as ended with their episode (for the
@@ -159,9 +162,18 @@ class OptionCounts:
         return {"ends": self.ends.copy(), "extrinsic": self.extrinsic.copy(), "head": self.head.copy()}
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of :attr:`ends` and :attr:`head`: :func:`option_summary` of the difference of two sums
-        up the options between them."""
+        """Copies of :attr:`ends` and :attr:`head`, for :meth:`summary` of what follows them."""
         return self.ends.copy(), self.head.copy()
+
+    def summary(self, since: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+        """:func:`option_summary` of the options counted since a :meth:`snapshot` (None: all), with the
+        head's decisions.
+
+        :param since: an earlier :meth:`snapshot` of these counts, or None
+        """
+        if since is None:
+            return option_summary(self.ends, self.head)
+        return option_summary(self.ends - since[0], self.head - since[1])
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore :meth:`state`.
@@ -560,11 +572,9 @@ class OptionHierarchy:
         rows = np.flatnonzero(decides)
         if not rows.size:
             return
-        q = q_high.detach().cpu().numpy()
-        best = np.where(valid, q, -np.inf).max(axis=1)
-        keep = np.zeros(len(subgoal), dtype=bool)
-        keep[rows] = best[rows] - q[rows, subgoal[rows]] <= self.head_margin
-        counts.add_head(rows, keep, beta)
+        q = q_high.detach().cpu().numpy()[rows]
+        best = np.where(valid[rows], q, -np.inf).max(axis=1)
+        counts.add_head(rows, best - q[np.arange(len(rows)), subgoal[rows]] <= self.head_margin, beta[rows])
 
     def _count_ends(
         self,

@@ -131,7 +131,7 @@ def evaluate_batch(
             records.extend(r for r in ended if r is not None)
     metrics = summarize(records)
     if counts is not None and counted is not None:
-        metrics["options"] = option_summary(counts.ends - counted[0], counts.head - counted[1])
+        metrics["options"] = counts.summary(since=counted)
     return metrics
 
 
@@ -278,11 +278,6 @@ class CurveCallback(ObjectSearchEvalCallback):
         init: dict[str, Any] | None = state["init"]
         return init
 
-    def _since(self, counts: OptionCounts) -> tuple[np.ndarray, np.ndarray]:
-        """The training options' counts since the last point."""
-        assert self._train_options is not None
-        return counts.ends - self._train_options[0], counts.head - self._train_options[1]
-
     def _on_step(self) -> bool:
         dones = self.locals.get("dones")
         if dones is not None:
@@ -312,8 +307,7 @@ class CurveCallback(ObjectSearchEvalCallback):
         }
         counts = _option_counts(self.model)
         if counts is not None:
-            ends, head = (counts.ends, counts.head) if self._train_options is None else self._since(counts)
-            point["options"] = {"eval": metrics.get("options"), "train": option_summary(ends, head)}
+            point["options"] = {"eval": metrics.get("options"), "train": counts.summary(since=self._train_options)}
             self._train_options = counts.snapshot()
         self.curve.append(point)
         with open(self.curve_path, "a") as f:
