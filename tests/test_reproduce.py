@@ -294,6 +294,48 @@ def test_batched_evaluation_matches_evaluate(quick_run: tuple[Path, dict]) -> No
         venv.close()
 
 
+def test_a_finished_run_ships_as_a_pretrained_agent(
+    quick_run: tuple[Path, dict], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hiem_sb3.pretrained as pretrained
+    from hiem_sb3 import evaluate, load_episodes
+    from hiem_sb3.reproduce.shipping import ship_run, unseen_episodes
+
+    out, _ = quick_run
+    manifest = ship_run(out, "hiem", 0, "quick-hiem", n_unseen=4, unseen_seed=3, out_dir=tmp_path)
+    result = json.loads((out / "methods" / "hiem" / "seed0" / "result.json").read_text())
+    results = manifest["results"]
+    for name, own in result["protocols"].items():  # the run's own figures on its fixed episodes
+        assert (results[name]["success_rate"], results[name]["spl"]) == (own["success_rate"], own["spl"]), name
+    assert f"{QUICK.n_eval_episodes} fixed" in results["episodes"] and results["unseen"]["n_episodes"] == 4
+    assert (
+        manifest["algo"] == "HIEM"
+        and "--budget quick" in manifest["training"]
+        and "from the h-dqn stage" in (manifest["training"])
+    )
+    # the unseen figures are the shipped agent's, loaded as a user loads it, on episodes the run never judged
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    env = gym.make("ObjectSearch-v0", **manifest["env_kwargs"], max_episode_steps=QUICK.max_episode_steps)
+    fixed = load_episodes(out / "episodes.json")
+    episodes = unseen_episodes(env, 4, 3, fixed)
+    assert len(episodes) == 4 and not set(episodes) & set(fixed)
+    model = pretrained.load_pretrained("quick-hiem", env=env, device="cpu")
+    np.random.seed(3)
+    model.set_random_seed(3)
+    with reproduce.evaluation_alpha(model):
+        again = evaluate(model, env, episodes=episodes, deterministic=False, exploration_rate=QUICK.eval_epsilon)
+    assert (again["success_rate"], again["spl"]) == (results["unseen"]["success_rate"], results["unseen"]["spl"])
+    env.close()
+    # what cannot ship says what can
+    with pytest.raises(ValueError, match=r"finished: .*hiem:0"):
+        ship_run(out, "hiem", 5, "nope", out_dir=tmp_path)
+    with pytest.raises(ValueError, match="shippable: the HIEM-class rows"):
+        ship_run(out, "a2c", 0, "nope", out_dir=tmp_path)
+    with pytest.raises(ValueError, match="not a hiem-reproduce folder"):
+        ship_run(tmp_path, "hiem", 0, "nope", out_dir=tmp_path)
+    assert not (tmp_path / "nope.json").exists()
+
+
 def test_the_replay_holds_buffer_size_transitions_in_all() -> None:
     for key in ("oc", "hiem"):  # HIEM's and OC's buffer_size counts all envs together, as DQN's does
         spec = QUICK.methods[key]
