@@ -207,6 +207,7 @@ def test_curve_points_and_the_result_carry_the_option_statistics(tmp_path: Path)
         assert training["head_decisions"]["states"] == 0  # no termination head in the proxy stage
     # the windows add up to the whole training's counts up to the last point
     total = result["hierarchy"]["options"]["n_options"]
+    assert result["hierarchy"]["options"]["head_decisions"]["states"] == 0  # the whole training's, head included
     assert sum(p["options"]["train"]["n_options"] for p in points) <= total
     assert result["protocols"]["authors"]["options"]["n_options"] > 0
 

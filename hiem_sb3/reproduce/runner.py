@@ -29,7 +29,7 @@ from hiem_sb3.common.checkpoints import (
 )
 from hiem_sb3.common.evaluation import Episode, evaluate, exploration
 from hiem_sb3.common.metrics import METRIC_KEYS, EpisodeRecord, summarize
-from hiem_sb3.hiem.acting import OptionCounts, option_summary, upgrade_ends
+from hiem_sb3.hiem.acting import OptionCounts, upgrade_ends
 from hiem_sb3.reproduce.building import base_vec_env, build_model, make_env, make_vec
 from hiem_sb3.reproduce.settings import FIGURE_METHODS, PROTOCOLS, MethodSpec, Settings, _clean, apply_recipe
 
@@ -417,7 +417,7 @@ def _hierarchy_stats(model: Any) -> dict[str, Any]:
         "option_length_mean": float(np.mean(lengths)),
         "intrinsic_success_rate": float(np.mean(successes)) if successes else None,
         "n_options": len(lengths),
-        **({} if counts is None else {"options": option_summary(counts.ends)}),
+        **({} if counts is None else {"options": counts.summary()}),
     }
 
 
