@@ -87,5 +87,8 @@ unpack
 mkdir -p "$OUT"
 run --seeds 0 --methods proxy,h-dqn,hiem     # seed 0 first: the proxy stage, h-DQN, then HIEM
 run --seeds 0 --methods hiem-low,dqn         # then HIEM-low and DQN
-run --seeds 1,2 --methods proxy,h-dqn,hiem,hiem-low,dqn
+# then seeds 1 and 2, each seed's HIEM as soon as its stages allow (a second HIEM seed is what the bar needs first)
+run --seeds 1 --methods proxy,h-dqn,hiem
+run --seeds 2 --methods proxy,h-dqn,hiem
+run --seeds 1,2 --methods hiem-low,dqn
 publish
