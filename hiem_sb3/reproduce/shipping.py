@@ -24,8 +24,9 @@ from hiem_sb3.pretrained import PRETRAINED_DIR, _algorithms, save_pretrained
 from hiem_sb3.reproduce.runner import evaluation_alpha, method_folder
 from hiem_sb3.reproduce.settings import RECIPES
 
-#: the seed of the unseen episodes' draw (the fixed episodes are drawn from ``episodes_seed``, 2021)
-UNSEEN_SEED = 7
+#: the seed of the unseen episodes' draw (the shipped agents' table in docs/training.md draws from it too; the
+#: fixed episodes come from ``episodes_seed``, 2021)
+UNSEEN_SEED = 77
 
 
 def algorithm_name(kind: str, recipe: str) -> str:
