@@ -49,15 +49,16 @@ def test_save_list_and_load_round_trip(monkeypatch, tmp_path):
 
 @pytest.fixture(scope="module")
 def greedy_setting():
-    """``env_kwargs`` -> (a 20-env VecEnv of 80-step episodes, the manifests' 100 fixed episodes), built once."""
+    """``(env_kwargs, max_steps)`` -> (a 20-env VecEnv of episodes cut at ``max_steps``, the manifests' 100 fixed
+    episodes), built once."""
     built = {}
 
-    def get(env_kwargs):
-        key = json.dumps(env_kwargs, sort_keys=True)
+    def get(env_kwargs, max_steps):
+        key = json.dumps([env_kwargs, max_steps], sort_keys=True)
         if key not in built:
             with gym.make("ObjectSearch-v0", **env_kwargs) as env:
                 episodes = make_episodes(env, 100, seed=2021)
-            venv = make_vec_env("ObjectSearch-v0", n_envs=20, env_kwargs={**env_kwargs, "max_episode_steps": 80})
+            venv = make_vec_env("ObjectSearch-v0", n_envs=20, env_kwargs={**env_kwargs, "max_episode_steps": max_steps})
             built[key] = (venv, episodes)
         return built[key]
 
@@ -71,10 +72,12 @@ def test_every_shipped_agent_loads_and_runs(name, greedy_setting):
     info = pretrained.pretrained_info(name)
     assert (pretrained.PRETRAINED_DIR / f"{name}.zip").stat().st_size <= 5 * 2**20
     # the manifest's greedy figures are on hiem-reproduce's 100 fixed episodes (seed 2021), which greedy play
-    # on this deterministic env replays exactly. Every shipped agent's greedy successes take at most 68 steps,
-    # so episodes cut at 80 steps keep the same successes at a sixth of the cost
+    # on this deterministic env replays exactly. Episodes cut after the longest greedy success (the manifest's,
+    # else 68 steps, the longest of the agents shipped before it was recorded) keep the same successes at a
+    # fraction of the cost
     assert "seed 2021" in info["results"]["episodes"]
-    venv, episodes = greedy_setting(info["env_kwargs"])
+    longest = info["results"]["greedy"].get("max_success_steps", 68)
+    venv, episodes = greedy_setting(info["env_kwargs"], longest + 12)
     model = pretrained.load_pretrained(name, env=venv)
     res = evaluate_batch(model, venv, episodes, deterministic=True, exploration_rate=None)
     greedy = info["results"]["greedy"]  # at most one episode of 100 apart (a tie another BLAS may break)

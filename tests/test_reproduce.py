@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -308,6 +309,8 @@ def test_a_finished_run_ships_as_a_pretrained_agent(
     for name, own in result["protocols"].items():  # the run's own figures on its fixed episodes
         assert (results[name]["success_rate"], results[name]["spl"]) == (own["success_rate"], own["spl"]), name
     assert f"{QUICK.n_eval_episodes} fixed" in results["episodes"] and results["unseen"]["n_episodes"] == 4
+    longest = results["greedy"]["max_success_steps"]  # the greedy replay's longest success
+    assert (longest > 0) == (results["greedy"]["success_rate"] > 0) and longest <= QUICK.max_episode_steps
     assert (
         manifest["algo"] == "HIEM"
         and "--budget quick" in manifest["training"]
@@ -333,6 +336,17 @@ def test_a_finished_run_ships_as_a_pretrained_agent(
         ship_run(out, "a2c", 0, "nope", out_dir=tmp_path)
     with pytest.raises(ValueError, match="not a hiem-reproduce folder"):
         ship_run(tmp_path, "hiem", 0, "nope", out_dir=tmp_path)
+    # an agent that does not replay the run's greedy figures is not the run's: nothing is written
+    copy = tmp_path / "copy"
+    run = copy / "methods" / "hiem" / "seed0"
+    run.mkdir(parents=True)
+    for name in ("settings.json", "episodes.json"):
+        shutil.copy(out / name, copy / name)
+    shutil.copy(out / "methods" / "hiem" / "seed0" / "model.zip", run / "model.zip")
+    result["protocols"]["greedy"]["success_rate"] += 0.5
+    (run / "result.json").write_text(json.dumps(result))
+    with pytest.raises(ValueError, match="not the run's agent"):
+        ship_run(copy, "hiem", 0, "nope", n_unseen=1, out_dir=tmp_path)
     assert not (tmp_path / "nope.json").exists()
 
 

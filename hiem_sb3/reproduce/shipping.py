@@ -85,6 +85,18 @@ def _training_line(result: dict[str, Any], settings: dict[str, Any]) -> str:
     return line + f"; {settings['n_envs']} envs, replay ratio {settings['replay_ratio']}"
 
 
+def _check_greedy(replayed: dict[str, Any], recorded: dict[str, Any], folder: Path) -> None:
+    """The loaded agent's greedy play on the fixed episodes must be the run's (one episode apart at most:
+    a tie that another BLAS breaks)."""
+    n = max(int(recorded.get("n_episodes", replayed["n_episodes"])), 1)
+    for key in ("success_rate", "spl"):
+        if abs(replayed[key] - recorded[key]) > 1.0 / n + 1e-9:
+            raise ValueError(
+                f"{folder / 'model.zip'} loaded on a plain env plays the fixed episodes greedily at {key} "
+                f"{replayed[key]:.3f}, the run recorded {recorded[key]:.3f}: not the run's agent"
+            )
+
+
 def ship_run(
     out: str | Path,
     key: str,
@@ -98,7 +110,9 @@ def ship_run(
 
     The manifest's ``results`` hold the run's own figures on the folder's fixed episodes (every
     protocol of ``result.json``) and ``unseen``: the loaded agent's on ``n_unseen`` other episodes at
-    the authors' protocol (stochastic, the folder's epsilon, alpha 0 where scheduled).
+    the authors' protocol (stochastic, the folder's epsilon, alpha 0 where scheduled). The loaded
+    agent also replays the fixed episodes greedily: unless that gives the run's greedy figures (one
+    episode apart at most), nothing is written; ``greedy.max_success_steps`` records its longest success.
 
     :param out: the ``hiem-reproduce --out`` folder
     :param key: the row (``hiem``, ``h-dqn``, ...)
@@ -137,8 +151,10 @@ def ship_run(
             unseen = evaluate(
                 model, env, episodes=episodes, deterministic=False, exploration_rate=float(settings["eval_epsilon"])
             )
+            greedy = evaluate(model, env, episodes=fixed, deterministic=True)
     finally:
         env.close()
+    _check_greedy(greedy, result["protocols"]["greedy"], folder)
     scene, draw = settings["scene"], settings["episodes_seed"]
     fixed_line = f"{len(fixed)} fixed {scene} episodes (seed {draw}, as hiem-reproduce)"
     results: dict[str, Any] = {
@@ -150,6 +166,9 @@ def ship_run(
             "episodes": f"make_episodes(env, ..., seed {unseen_seed}) without the fixed ones, the authors' protocol",
         },
     }
+    # the longest greedy success: a check of the figures may cut the episodes after it
+    steps = [e["steps"] for e in greedy["episodes"] if e["success"]]
+    results["greedy"]["max_success_steps"] = max(steps, default=0)
     manifest = {
         "description": (
             f"{key} of hiem-reproduce --budget {settings['budget']} (seed {seed}); evaluate with "
