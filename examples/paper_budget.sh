@@ -86,9 +86,12 @@ run() { hiem-reproduce --budget paper --recipe paper --out "$OUT" --resume $LEAR
 unpack
 mkdir -p "$OUT"
 run --seeds 0 --methods proxy,h-dqn,hiem     # seed 0 first: the proxy stage, h-DQN, then HIEM
-run --seeds 0 --methods hiem-low,dqn         # then HIEM-low and DQN
+run --seeds 0 --methods hiem-low             # then HIEM-low
 # then seeds 1 and 2, each seed's HIEM as soon as its stages allow (a second HIEM seed is what the bar needs first)
 run --seeds 1 --methods proxy,h-dqn,hiem
 run --seeds 2 --methods proxy,h-dqn,hiem
-run --seeds 1,2 --methods hiem-low,dqn
+run --seeds 1,2 --methods hiem-low
+# DQN last: SB3's DQN pools the raw maps in every forward and learns in the acting process, about 1,500 frames/s
+# on the Zen 1 VM, and its 300,000 episodes of up to 500 frames are ~100M frames a seed (the HIEM rows: 25-60M)
+run --seeds 0,1,2 --methods dqn
 publish
