@@ -28,7 +28,7 @@ publish() {
     mkdir -p "$DOCS/table1_paper_budget"
     if [ -f "$OUT/results.json" ]; then cp "$OUT/results.json" "$DOCS/table1_paper_budget.json"; fi
     # one JSON line per learning-curve point (SR, SPL, frames, episodes, wall time) of every run so far
-    find "$OUT" -name curve.jsonl | sort | while read -r f; do
+    find "$OUT" -name curve.jsonl -size +0 | sort | while read -r f; do  # a run without a point yet: nothing
         name=$(dirname "${f#"$OUT"/}" | tr '/' '_')
         published="$DOCS/table1_paper_budget/$name.jsonl"
         # a run started again (a new machine without the packed state) is the same run: keep a longer curve
