@@ -157,8 +157,10 @@ def draw_apartment_views(path: Path, scale: int = 6) -> None:
 
 def _curves_title(rows: Sequence[dict[str, Any]], settings: dict[str, Any]) -> str:
     seeds = max((len(r["seeds"]) for r in rows if r["curve"]), default=0)
+    one = sorted({s for r in rows if r["curve"] for s in r["seeds"]})
+    over = f"seed {one[0]}" if len(one) == 1 else f"mean of {seeds} seeds"
     return (
-        f"{settings['budget']} budget: evaluation SPL, mean of {seeds} seeds ({settings['n_curve_episodes']} "
+        f"{settings['budget']} budget: evaluation SPL, {over} ({settings['n_curve_episodes']} "
         f"episodes, epsilon {settings['eval_epsilon']:g})"
     )
 
