@@ -151,7 +151,7 @@ def ship_run(
             unseen = evaluate(
                 model, env, episodes=episodes, deterministic=False, exploration_rate=float(settings["eval_epsilon"])
             )
-            greedy = evaluate(model, env, episodes=fixed, deterministic=True)
+            greedy = evaluate(model, env, episodes=fixed, deterministic=True, exploration_rate=0.0)  # PROTOCOLS'
     finally:
         env.close()
     _check_greedy(greedy, result["protocols"]["greedy"], folder)
