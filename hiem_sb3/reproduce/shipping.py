@@ -72,9 +72,8 @@ def finished_runs(out: Path) -> list[str]:
     return sorted(f"{p.parent.parent.name}:{p.parent.name.removeprefix('seed')}" for p in found)
 
 
-def _training_line(result: dict[str, Any], settings: dict[str, Any]) -> str:
+def _training_line(result: dict[str, Any], settings: dict[str, Any], recipe: str) -> str:
     init = result.get("init") or {}
-    recipe = settings.get("recipe", "paper")
     line = (
         f"hiem-reproduce --budget {settings['budget']} --recipe {recipe}, seed {result['seed']}: "
         f"{result['timesteps']:,} frames ({result['train_episodes']:,} episodes)"
@@ -136,7 +135,8 @@ def ship_run(
         )
     settings = json.loads((out / "settings.json").read_text())
     result = json.loads((folder / "result.json").read_text())
-    algo = algorithm_name(result["kind"], settings.get("recipe", "paper"))  # folders before recipes: the paper's
+    recipe = settings.get("recipe", "paper")  # folders from before recipes were the paper's
+    algo = algorithm_name(result["kind"], recipe)
     if not (folder / "model.zip").is_file():
         raise ValueError(f"{folder} has a result but no model.zip to ship")
     env_kwargs = {"scene": settings["scene"], "resolution": int(settings["resolution"])}
@@ -174,7 +174,7 @@ def ship_run(
             f"{key} of hiem-reproduce --budget {settings['budget']} (seed {seed}); evaluate with "
             f"deterministic=False, exploration_rate={settings['eval_epsilon']}"
         ),
-        "training": _training_line(result, settings),
+        "training": _training_line(result, settings, recipe),
         "results": results,
     }
     save_pretrained(model, name, env_kwargs, out_dir=out_dir, **manifest)
