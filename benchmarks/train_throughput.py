@@ -38,13 +38,18 @@ per update, the frames/s that two free cores would give (the slower of the two p
 hours of the authors' budget at that rate (100k proxy + 200k h-DQN + 300k HIEM episodes of
 ``--episode-frames`` frames, 400 by default; the runs' mean episode length is printed beside).
 
+``dqn`` part (issue 22): the paper budget's DQN row (SB3's DQN on :class:`hiem_sb3.HIEMTrunkExtractor`,
+a 4-frame history, the authors' replay) on the env's per-pose pooled maps, as the reproduction
+trains it, against the same model pooling the raw maps in every forward (before): warm-up chunks
+untimed, then ``--chunks`` chunks of ``--frames`` frames each, the two interleaved.
+
 ``update`` part: one gradient step of the HIEM stage on the same batches, by hand and by autograd
 (the two interleaved batch by batch), and the optimiser's clip and step; then the step's matrix
 products alone, back to back: their CPU time, GFLOP/s and the frames/s they bound the learner to
 on this machine (one update per 100 frames at the authors' ratio). The bound depends on the CPU's
 vector units far more than on the code: see benchmarks/README.md.
 
-    python benchmarks/train_throughput.py [--part all|env|train|paper|update] [--frames 20000]
+    python benchmarks/train_throughput.py [--part all|env|train|paper|dqn|update] [--frames 20000]
 """
 
 from __future__ import annotations
@@ -540,9 +545,43 @@ def update_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
     env.close()
 
 
+def dqn_part(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    from dataclasses import replace
+
+    from hiem_sb3.reproduce.building import MAP_RESOLUTION, VecHistory, build_model
+    from hiem_sb3.reproduce.settings import PAPER, apply_recipe
+
+    settings = apply_recipe(replace(PAPER, recipe="paper"))
+    spec = settings.methods["dqn"]
+    kwargs = {"scene": settings.scene, "resolution": settings.resolution, "cache": "disk"}
+    models = {}
+    for name, extra in (("raw maps (before)", {}), ("pooled maps", {"pooled_resolution": MAP_RESOLUTION})):
+        venv = VecHistory(
+            make_vec_env("ObjectSearch-v0", n_envs=settings.n_envs, seed=0, env_kwargs={**kwargs, **extra})
+        )
+        model = build_model(spec, settings, venv, seed=0)
+        model.learn(model.learning_starts + 2 * args.frames // 10)  # replay filled past learning_starts
+        models[name] = model
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(args.chunks):
+        for name, model in models.items():
+            start, frames = time.perf_counter(), model.num_timesteps
+            model.learn(args.frames, reset_num_timesteps=False)
+            rates[name].append((model.num_timesteps - frames) / (time.perf_counter() - start))
+    before = float(np.median(rates["raw maps (before)"]))
+    rows = [{"input": name, "frames_per_s": float(np.median(r)), "runs": r} for name, r in rates.items()]
+    results["dqn"] = rows
+    print("\n| DQN row (paper budget) | frames/s (median) | x before |")
+    print("| --- | ---: | ---: |")
+    for row in rows:
+        print(f"| {row['input']} | {row['frames_per_s']:,.0f} | {row['frames_per_s'] / before:.2f} |")
+    for model in models.values():
+        model.get_env().close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--part", choices=("all", "env", "train", "paper", "update"), default="all")
+    parser.add_argument("--part", choices=("all", "env", "train", "paper", "dqn", "update"), default="all")
     parser.add_argument("--scene", default="apartment")
     parser.add_argument("--resolution", type=int, default=None, help="image side (default: the env's)")
     parser.add_argument("--hidden", type=int, default=128)
@@ -602,6 +641,8 @@ def main() -> None:
         train_part(args, results)
     if args.part in ("all", "paper"):
         paper_part(args, results)
+    if args.part in ("all", "dqn"):
+        dqn_part(args, results)
     if args.part in ("all", "update"):
         update_part(args, results)
     if args.json:

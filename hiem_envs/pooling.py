@@ -9,15 +9,20 @@ of its observation table once and hand the results out as extra observation keys
 distance: the keys carry no privileged quantity.
 
 :mod:`hiem_sb3.common.subgoals` pools every frame with these same functions, so the keys equal
-what the agent would compute itself, bit for bit (a test pins it).
+what the agent would compute itself, bit for bit (a test pins it). :class:`PooledObservation` adds
+the same keys to a single env, pooling each frame as it comes.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from hiem_envs.cache import label_areas
+from hiem_envs.scenes import N_LABELS
 
 #: extra observation keys: flat so that SB3 does not take them for images
 POOLED_KEYS = ("pooled_segmentation", "pooled_depth", "label_shares")
@@ -160,4 +165,58 @@ def pooled_bytes(n_labels: int, resolution: int) -> int:
     return resolution * resolution * (n_labels + 1) + 4 * n_labels
 
 
-__all__ = ["POOLED_KEYS", "pool_depth", "pool_segmentation", "pooled_bytes", "pooled_spaces", "pooled_table"]
+class PooledObservation(gym.ObservationWrapper):
+    """The vector env's per-pose pooled keys (:data:`POOLED_KEYS`) on one ``ObjectSearch-v0`` env,
+    pooled from each observation's ``segmentation`` and ``depth`` (the same functions, so the same
+    bits as ``ObjectSearchVectorEnv(pooled_resolution=resolution)``).
+
+    A model trained on the vector env's pooled keys through SB3's own policies (which need every key
+    of their observation space) then acts on a single env too.
+
+    :param env: an ``ObjectSearch-v0`` env (wrapped or not), whose observation has ``segmentation`` and ``depth``
+    :param resolution: cells per side (10, as HIEM)
+    """
+
+    def __init__(self, env: gym.Env, resolution: int = 10) -> None:
+        space = env.observation_space
+        if not isinstance(space, spaces.Dict) or not all(k in space.spaces for k in ("segmentation", "depth")):
+            raise ValueError(f"PooledObservation needs a Dict observation with 'segmentation' and 'depth', got {space}")
+        height, width = space["segmentation"].shape or (0, 0)
+        if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or resolution < 1:
+            raise ValueError(f"resolution must be an int >= 1, got {resolution!r}")
+        if resolution > min(height, width):
+            raise ValueError(f"resolution {resolution} is larger than the image ({height} x {width})")
+        super().__init__(env)
+        self.resolution = int(resolution)
+        target = space.spaces.get("target")
+        self.n_labels = int(target.n) if isinstance(target, spaces.Discrete) else N_LABELS
+        depth = space["depth"]
+        assert isinstance(depth, spaces.Box)
+        self.max_depth = float(np.max(depth.high))  # the env's camera.max_depth, as the vector env pools with
+        self.observation_space = spaces.Dict({**space.spaces, **pooled_spaces(self.n_labels, self.resolution)})
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        """``observation`` with the pooled keys added.
+
+        :param observation: the wrapped env's observation
+        """
+        seg = np.asarray(observation["segmentation"])[None]
+        depth = np.asarray(observation["depth"])[None]
+        r = self.resolution
+        return {
+            **observation,
+            "pooled_segmentation": pool_segmentation(seg, self.n_labels, r).reshape(-1),
+            "pooled_depth": pool_depth(depth, r, self.max_depth).reshape(-1),
+            "label_shares": label_areas(seg, self.n_labels)[0],
+        }
+
+
+__all__ = [
+    "POOLED_KEYS",
+    "PooledObservation",
+    "pool_depth",
+    "pool_segmentation",
+    "pooled_bytes",
+    "pooled_spaces",
+    "pooled_table",
+]

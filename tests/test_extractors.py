@@ -10,9 +10,11 @@ from stable_baselines3 import A2C, DQN
 from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from hiem_sb3 import evaluate
+from hiem_envs.pooling import PooledObservation
+from hiem_sb3 import evaluate, make_vec_env
 from hiem_sb3.common.extractors import HIEMTrunkExtractor, wrap_history
 from hiem_sb3.common.subgoals import downsample_depth, downsample_segmentation, quantize_shares
+from hiem_sb3.reproduce import VecHistory
 from tests.conftest import tiny_spec
 
 POLICY_KWARGS = {
@@ -111,3 +113,68 @@ def test_sb3_runs_on_tiny_room(algo: str) -> None:
     assert result["spl"] == pytest.approx(np.mean([e["success"] * e["min_steps"] / e["steps"] for e in episodes]))
     eval_env.close()
     venv.close()
+
+
+def _vec(pooled: bool, seed: int = 0) -> VecHistory:
+    kwargs = {"scene": tiny_spec(), "resolution": 16, "max_episode_steps": 30}
+    if pooled:
+        kwargs["pooled_resolution"] = 10
+    return VecHistory(make_vec_env("ObjectSearch-v0", n_envs=2, seed=seed, env_kwargs=kwargs))
+
+
+def test_pooled_maps_give_the_raw_maps_features() -> None:
+    """With the env's pooled maps the extractor reads them instead of pooling: the same inputs, bit for bit,
+    and the same parameters, so a model trained on either acts on the other."""
+    raw_env, pooled_env = _vec(False), _vec(True)
+    raw = HIEMTrunkExtractor(raw_env.observation_space, hidden=32)  # type: ignore[arg-type]
+    pooled = HIEMTrunkExtractor(pooled_env.observation_space, hidden=32)  # type: ignore[arg-type]
+    assert pooled.pooled and not raw.pooled
+    pooled.load_state_dict(raw.state_dict())
+    rng = np.random.default_rng(0)
+    obs_raw, obs_pooled = raw_env.reset(), pooled_env.reset()
+    for _ in range(12):
+        a = preprocess_obs({k: th.as_tensor(v) for k, v in obs_raw.items()}, raw_env.observation_space)
+        b = preprocess_obs({k: th.as_tensor(v) for k, v in obs_pooled.items()}, pooled_env.observation_space)
+        for x, y in zip(raw.preprocess(a), pooled.preprocess(b), strict=True):  # type: ignore[arg-type]
+            assert x.dtype == y.dtype and th.equal(x, y)
+        assert th.equal(raw(a), pooled(b))
+        actions = rng.integers(6, size=2)
+        obs_raw, obs_pooled = raw_env.step(actions)[0], pooled_env.step(actions)[0]
+    # a pooled space of another resolution is not read (the raw maps are pooled instead)
+    assert not HIEMTrunkExtractor(pooled_env.observation_space, hidden=32, resolution=8).pooled  # type: ignore[arg-type]
+    raw_env.close()
+    pooled_env.close()
+
+
+def _dqn(pooled: bool) -> DQN:
+    env = _vec(pooled)
+    kwargs = {"learning_starts": 40, "buffer_size": 400, "batch_size": 16, "target_update_interval": 50}
+    model = DQN("MultiInputPolicy", env, train_freq=2, policy_kwargs=POLICY_KWARGS, seed=0, **kwargs)
+    model.learn(300)
+    env.close()
+    return model
+
+
+def test_sb3_dqn_on_pooled_maps_trains_the_same_weights() -> None:
+    raw, pooled = _dqn(False), _dqn(True)
+    assert pooled.q_net.features_extractor.pooled  # type: ignore[attr-defined]
+    for a, b in zip(raw.policy.parameters(), pooled.policy.parameters(), strict=True):
+        assert th.equal(a, b)
+    # and the pooled model acts on a single env through PooledObservation and wrap_history
+    single = wrap_history(PooledObservation(gym.make("ObjectSearch-v0", scene=tiny_spec(), resolution=16), 10))
+    assert single.observation_space == pooled.observation_space
+    result = evaluate(pooled, single, n_episodes=1, seed=0)
+    assert result["n_episodes"] == 1
+    single.close()
+
+
+def test_pooled_observation_rejects_bad_input() -> None:
+    env = gym.make("ObjectSearch-v0", scene=tiny_spec(), resolution=16)
+    with pytest.raises(ValueError, match="larger than the image"):
+        PooledObservation(env, 20)
+    with pytest.raises(ValueError, match="int >= 1"):
+        PooledObservation(env, 0)
+    with pytest.raises(ValueError, match="'segmentation' and 'depth'"):
+        PooledObservation(gym.make("CartPole-v1"), 10)
+    assert env.reset(seed=0)[0]["segmentation"].shape == (16, 16)  # the env still works
+    env.close()

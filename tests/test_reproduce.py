@@ -414,13 +414,20 @@ def test_the_curve_is_taken_every_so_many_episodes_and_written_as_it_grows(tmp_p
     assert [json.loads(line) for line in lines] == curve
 
 
-def test_vec_history_stacks_as_wrap_history() -> None:
+@pytest.mark.parametrize("pooled", [False, True])
+def test_vec_history_stacks_as_wrap_history(pooled: bool) -> None:
+    """Also with the vector env's pooled maps, which ``PooledObservation`` gives a single env, bit for bit."""
+    from hiem_envs.pooling import PooledObservation
     from hiem_sb3 import make_vec_env, wrap_history
 
     kwargs = {"scene": "studio", "resolution": 32, "max_episode_steps": 7}
-    venv = reproduce.VecHistory(make_vec_env("ObjectSearch-v0", n_envs=1, seed=3, env_kwargs=kwargs))
-    env = wrap_history(gym.make("ObjectSearch-v0", **kwargs))
+    vec_kwargs = {**kwargs, "pooled_resolution": 10} if pooled else kwargs
+    venv = reproduce.VecHistory(make_vec_env("ObjectSearch-v0", n_envs=1, seed=3, env_kwargs=vec_kwargs))
+    single = gym.make("ObjectSearch-v0", **kwargs)
+    env = wrap_history(PooledObservation(single, 10) if pooled else single)
     assert venv.observation_space == env.observation_space
+    assert ("pooled_segmentation" in env.observation_space.spaces) == pooled  # type: ignore[attr-defined]
+    assert "label_shares" not in env.observation_space.spaces  # type: ignore[attr-defined]
     obs, _ = env.reset(seed=3)
     vobs = venv.reset()
     rng = np.random.default_rng(0)

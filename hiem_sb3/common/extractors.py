@@ -16,6 +16,13 @@ observation and, like HIEM, fills the history with the first frame of an episode
 (``padding_type="reset"``). SB3's ``VecFrameStack`` was not used because it cannot stack the
 ``Discrete`` target and pads with zeros. The extractor also accepts an unstacked observation
 (history 1).
+
+Pooled maps: where the observation also has the vector env's per-pose pooled maps
+(``pooled_segmentation`` and ``pooled_depth``, from ``pooled_resolution=10``, or
+:class:`hiem_envs.pooling.PooledObservation` on a single env), the extractor reads them instead of
+pooling the raw maps in every forward: they are the same uint8 numbers, so the features are the
+same bit for bit, and the parameters are the same either way (a model trained on one path acts on
+the other).
 """
 
 from __future__ import annotations
@@ -42,6 +49,18 @@ from hiem_sb3.common.subgoals import (
 
 #: keys of the observation the baselines see (the same inputs as HIEM: no RGB)
 INPUT_KEYS = ("segmentation", "depth", "target")
+#: the env's pooled maps of ``segmentation`` and ``depth``, kept beside them where the env has them
+POOLED_MAP_KEYS = ("pooled_segmentation", "pooled_depth")
+
+
+def input_keys(space: spaces.Space) -> list[str]:
+    """The keys of ``space`` the baselines' trunk reads: :data:`INPUT_KEYS`, and :data:`POOLED_MAP_KEYS`
+    where the space has them.
+
+    :param space: an ``ObjectSearch-v0`` observation space
+    """
+    present = set(space.spaces) if isinstance(space, spaces.Dict) else set()
+    return [*INPUT_KEYS, *(k for k in POOLED_MAP_KEYS if k in present)]
 
 
 def wrap_history(env: gym.Env, history: int = HISTORY_LENGTH) -> gym.Env:
@@ -49,6 +68,9 @@ def wrap_history(env: gym.Env, history: int = HISTORY_LENGTH) -> gym.Env:
 
     The wrappers pass ``reset`` options and ``info`` through, so
     :func:`hiem_sb3.evaluate` and :class:`hiem_sb3.ObjectSearchEvalCallback` work on the result.
+
+    The env's pooled maps (:data:`POOLED_MAP_KEYS`, e.g. from
+    :class:`hiem_envs.pooling.PooledObservation`) are kept too where it has them.
 
     :param env: an ``ObjectSearch-v0`` env
     :param history: number of stacked observations (4 in the paper); 1 disables stacking
@@ -59,13 +81,12 @@ def wrap_history(env: gym.Env, history: int = HISTORY_LENGTH) -> gym.Env:
     if history < 1:
         raise ValueError(f"history must be >= 1, got {history}")
     space = env.observation_space
+    keys = input_keys(space)
     if isinstance(space, spaces.Dict) and all(k in space.spaces for k in INPUT_KEYS):
-        frame = sum(
-            int(np.prod(space[k].shape or (1,))) * np.dtype(space[k].dtype or np.int64).itemsize for k in INPUT_KEYS
-        )
+        frame = sum(int(np.prod(space[k].shape or (1,))) * np.dtype(space[k].dtype or np.int64).itemsize for k in keys)
         # the wrapper keeps ``history`` frames and returns a stacked copy of them
         check_memory(lambda history: 2 * history * frame, {"history": int(history)}, "the frame stack of one env")
-    wrapped: gym.Env = FilterObservation(env, list(INPUT_KEYS))
+    wrapped: gym.Env = FilterObservation(env, keys)
     if history > 1:
         wrapped = FrameStackObservation(wrapped, history, padding_type="reset")
     return wrapped
@@ -97,6 +118,18 @@ def _space_info(observation_space: spaces.Dict) -> tuple[int, int, float]:
     return n_labels, history, max_depth
 
 
+def _has_pooled_maps(observation_space: spaces.Dict, history: int, resolution: int, n_labels: int) -> bool:
+    """Whether the space has the pooled maps at this history, resolution and label count (else the
+    raw maps are pooled)."""
+    if not all(k in observation_space.spaces for k in POOLED_MAP_KEYS):
+        return False
+    cells = resolution * resolution
+    lead = () if len(observation_space["segmentation"].shape or ()) == 2 else (history,)  # unstacked or stacked
+    return observation_space["pooled_segmentation"].shape == (*lead, cells * n_labels) and observation_space[
+        "pooled_depth"
+    ].shape == (*lead, cells)
+
+
 class HIEMTrunkExtractor(BaseFeaturesExtractor):
     """HIEM's high-level trunk on ``ObjectSearch-v0`` observations, for SB3's ``MultiInputPolicy``.
 
@@ -115,14 +148,19 @@ class HIEMTrunkExtractor(BaseFeaturesExtractor):
         self.resolution = resolution
         # the Q and termination heads of HighLevelNetwork are unused here (n_subgoals=1)
         self.trunk = HighLevelNetwork(self.n_labels, 1, resolution, self.history, hidden)
+        self.pooled = _has_pooled_maps(observation_space, self.history, resolution, self.n_labels)
 
     def preprocess(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Raw (SB3-preprocessed) observations -> HIEM's inputs.
 
         :param observations: ``segmentation`` ``(B, [T,] H, W)`` label ids as floats, ``depth``
-            the same shape in metres, ``target`` one-hot ``(B, [T *] n_labels)`` (SB3's preprocessing)
+            the same shape in metres, ``target`` one-hot ``(B, [T *] n_labels)`` (SB3's preprocessing);
+            read instead of the raw maps where the space has them: ``pooled_segmentation``
+            ``(B, [T,] r * r * L)`` and ``pooled_depth`` ``(B, [T,] r * r)``, uint8 values as floats
         :return: seg ``(B, T, r, r, L)`` and depth ``(B, T, r, r)`` in [0, 1], target ids ``(B,)``
         """
+        if self.pooled:
+            return self._pooled_inputs(observations)
         seg_raw = observations["segmentation"]
         device = seg_raw.device
         height, width = seg_raw.shape[-2:]
@@ -138,6 +176,15 @@ class HIEMTrunkExtractor(BaseFeaturesExtractor):
         target = observations["target"].reshape(batch, -1)[:, -self.n_labels :].argmax(dim=1)
         return seg_t, depth_t, target
 
+    def _pooled_inputs(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        pooled_seg = observations["pooled_segmentation"]
+        batch, r, t = pooled_seg.shape[0], self.resolution, self.history
+        # float32 x / 255: unit_float's bits on the uint8 maps the raw path pools
+        seg = pooled_seg.detach().to(th.float32).reshape(batch, t, r, r, self.n_labels) / 255.0
+        depth = observations["pooled_depth"].detach().to(th.float32).reshape(batch, t, r, r) / 255.0
+        target = observations["target"].reshape(batch, -1)[:, -self.n_labels :].argmax(dim=1)
+        return seg, depth, target
+
     def forward(self, observations: dict[str, Any]) -> th.Tensor:  # type: ignore[override]
         """:return: the trunk's fused features ``(B, hidden)``
 
@@ -147,4 +194,4 @@ class HIEMTrunkExtractor(BaseFeaturesExtractor):
         return self.trunk.features(seg, depth, target)
 
 
-__all__ = ["INPUT_KEYS", "HIEMTrunkExtractor", "wrap_history"]
+__all__ = ["INPUT_KEYS", "POOLED_MAP_KEYS", "HIEMTrunkExtractor", "input_keys", "wrap_history"]

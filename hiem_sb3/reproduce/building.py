@@ -14,8 +14,9 @@ from stable_baselines3 import A2C, DQN
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from hiem_envs.pooling import PooledObservation
 from hiem_sb3.common.baselines import RandomPolicy
-from hiem_sb3.common.extractors import INPUT_KEYS, HIEMTrunkExtractor, wrap_history
+from hiem_sb3.common.extractors import INPUT_KEYS, HIEMTrunkExtractor, input_keys, wrap_history
 from hiem_sb3.common.replay_ratio import replay_ratio_kwargs
 from hiem_sb3.common.subgoals import HISTORY_LENGTH, default_subgoal_label_ids
 from hiem_sb3.privileged import OraclePolicy
@@ -36,17 +37,19 @@ def stacks_history(settings: Settings, kind: str) -> bool:
 
 
 def reads_pooled_maps(settings: Settings, kind: str) -> bool:
-    """Whether a kind reads the env's per-pose pooled maps (HIEM, OC, HindsightDQN).
+    """Whether a kind reads the env's per-pose pooled maps: all that learn (HIEM, OC, HindsightDQN, and
+    SB3's DQN and A2C through :class:`~hiem_sb3.HIEMTrunkExtractor`), the same inputs as the raw maps'.
 
-    :param settings: the run's settings
+    :param settings: the run's settings (unused: every recipe's learners read them)
     :param kind: the method kind
     """
-    return kind in ("hiem", "oc") or (kind == "dqn" and recipe_of(settings).dqn == "hindsight")
+    return kind in ("hiem", "oc", "dqn", "a2c")
 
 
 def make_env(settings: Settings, kind: str, perception: bool = False) -> gym.Env:
     """One env for ``kind`` (figures, the untrained rows): SB3's DQN and A2C get HIEM's inputs with a
-    4-frame history (the others stack themselves, :func:`stacks_history`).
+    4-frame history (the others stack themselves, :func:`stacks_history`) and the pooled maps of
+    their training env (:class:`~hiem_envs.pooling.PooledObservation`), which SB3's policies need.
 
     :param settings: the run's settings
     :param kind: the method kind
@@ -63,12 +66,16 @@ def make_env(settings: Settings, kind: str, perception: bool = False) -> gym.Env
         from hiem_envs.perception import PredictedPerception
 
         env = PredictedPerception(env)
-    return wrap_history(env) if stacks_history(settings, kind) else env
+    if not stacks_history(settings, kind):
+        return env
+    if reads_pooled_maps(settings, kind) and not perception:
+        env = PooledObservation(env, MAP_RESOLUTION)
+    return wrap_history(env)
 
 
 class VecHistory(VecEnvWrapper):
-    """:func:`~hiem_sb3.wrap_history` for a VecEnv: HIEM's inputs (segmentation, depth, target),
-    the last ``history`` observations stacked.
+    """:func:`~hiem_sb3.wrap_history` for a VecEnv: HIEM's inputs (segmentation, depth, target, and the
+    env's pooled maps where it has them), the last ``history`` observations stacked.
 
     The observation space is ``wrap_history``'s, so a model trained on it also runs on one
     wrapped env. As ``FrameStackObservation(padding_type="reset")`` does (and unlike SB3's
@@ -85,11 +92,12 @@ class VecHistory(VecEnvWrapper):
             raise ValueError(f"VecHistory needs an ObjectSearch-v0 Dict observation space, got {space}")
         if isinstance(history, bool) or not isinstance(history, int) or history < 1:
             raise ValueError(f"history must be an int >= 1, got {history!r}")
-        single = spaces.Dict({k: space[k] for k in INPUT_KEYS})
+        keys = input_keys(space)
+        single = spaces.Dict({k: space[k] for k in keys})
         super().__init__(venv, observation_space=batch_space(single, history))
         self.history = history
         self._stack = {
-            k: np.zeros((venv.num_envs, history, *(space[k].shape or ())), dtype=space[k].dtype) for k in INPUT_KEYS
+            k: np.zeros((venv.num_envs, history, *(space[k].shape or ())), dtype=space[k].dtype) for k in keys
         }
 
     def _stacked(self) -> dict[str, np.ndarray]:

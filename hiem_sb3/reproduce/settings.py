@@ -170,8 +170,8 @@ class Settings:
     :param learning_rate: learning rate of all learned methods (RMSProp)
     :param learning_starts: random frames before the first update (off-policy methods)
     :param buffer_size: replay capacity in transitions, all envs together (HIEM and OC)
-    :param dqn_buffer_size: DQN's replay capacity (SB3's Dict buffer keeps the raw stacked
-        32 x 32 observations twice, about 40 KB a transition)
+    :param dqn_buffer_size: DQN's replay capacity (SB3's Dict buffer keeps the stacked observations
+        twice, raw 32 x 32 maps and their pooled 10 x 10 ones: about 74 KB a transition)
     :param target_update_interval: env frames between target-network copies (off-policy methods)
     :param exploration_fraction: DQN and OC: share of training over which epsilon decays 1 -> 0.1
     :param alpha_warmup_episodes: HIEM: episodes at alpha 1 before alpha decays (the authors': 100)
