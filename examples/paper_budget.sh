@@ -91,7 +91,8 @@ run --seeds 0 --methods hiem-low             # then HIEM-low
 run --seeds 1 --methods proxy,h-dqn,hiem
 run --seeds 2 --methods proxy,h-dqn,hiem
 run --seeds 1,2 --methods hiem-low
-# DQN last: SB3's DQN pools the raw maps in every forward and learns in the acting process, about 1,500 frames/s
-# on the Zen 1 VM, and its 300,000 episodes of up to 500 frames are ~100M frames a seed (the HIEM rows: 25-60M)
+# DQN last: SB3's DQN learns in the acting process (1,500 frames/s on the Zen 1 VM when it pooled the raw maps in
+# every forward; 1.85x that on the pooled maps now), and its 300,000 episodes of up to 500 frames are ~100M frames
+# a seed (the HIEM rows: 25-60M)
 run --seeds 0,1,2 --methods dqn
 publish
