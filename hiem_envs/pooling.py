@@ -202,13 +202,8 @@ class PooledObservation(gym.ObservationWrapper):
         """
         seg = np.asarray(observation["segmentation"])[None]
         depth = np.asarray(observation["depth"])[None]
-        r = self.resolution
-        return {
-            **observation,
-            "pooled_segmentation": pool_segmentation(seg, self.n_labels, r).reshape(-1),
-            "pooled_depth": pool_depth(depth, r, self.max_depth).reshape(-1),
-            "label_shares": label_areas(seg, self.n_labels)[0],
-        }
+        pooled = pooled_table(seg, depth, self.n_labels, self.resolution, self.max_depth)  # a table of one pose
+        return {**observation, **{k: v[0] for k, v in pooled.items()}}
 
 
 __all__ = [

@@ -159,8 +159,13 @@ class HIEMTrunkExtractor(BaseFeaturesExtractor):
             ``(B, [T,] r * r * L)`` and ``pooled_depth`` ``(B, [T,] r * r)``, uint8 values as floats
         :return: seg ``(B, T, r, r, L)`` and depth ``(B, T, r, r)`` in [0, 1], target ids ``(B,)``
         """
-        if self.pooled:
-            return self._pooled_inputs(observations)
+        batch = observations["target"].shape[0]
+        # the target is the same in every stacked frame: take the newest one-hot block
+        target = observations["target"].reshape(batch, -1)[:, -self.n_labels :].argmax(dim=1)
+        seg, depth = self._pooled_maps(observations) if self.pooled else self._pool(observations)
+        return seg, depth, target
+
+    def _pool(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
         seg_raw = observations["segmentation"]
         device = seg_raw.device
         height, width = seg_raw.shape[-2:]
@@ -170,20 +175,17 @@ class HIEMTrunkExtractor(BaseFeaturesExtractor):
         r, t = self.resolution, self.history
         seg = quantize_shares(downsample_segmentation(seg_ids, self.n_labels, r, channels_last=True))
         depth = quantize_depth(downsample_depth(depth_raw, r), self.max_depth)
-        seg_t = unit_float(seg, device).view(batch, t, r, r, self.n_labels)
-        depth_t = unit_float(depth, device).view(batch, t, r, r)
-        # the target is the same in every stacked frame: take the newest one-hot block
-        target = observations["target"].reshape(batch, -1)[:, -self.n_labels :].argmax(dim=1)
-        return seg_t, depth_t, target
+        return unit_float(seg, device).view(batch, t, r, r, self.n_labels), unit_float(depth, device).view(
+            batch, t, r, r
+        )
 
-    def _pooled_inputs(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    def _pooled_maps(self, observations: dict[str, th.Tensor]) -> tuple[th.Tensor, th.Tensor]:
         pooled_seg = observations["pooled_segmentation"]
         batch, r, t = pooled_seg.shape[0], self.resolution, self.history
         # float32 x / 255: unit_float's bits on the uint8 maps the raw path pools
         seg = pooled_seg.detach().to(th.float32).reshape(batch, t, r, r, self.n_labels) / 255.0
         depth = observations["pooled_depth"].detach().to(th.float32).reshape(batch, t, r, r) / 255.0
-        target = observations["target"].reshape(batch, -1)[:, -self.n_labels :].argmax(dim=1)
-        return seg, depth, target
+        return seg, depth
 
     def forward(self, observations: dict[str, Any]) -> th.Tensor:  # type: ignore[override]
         """:return: the trunk's fused features ``(B, hidden)``
